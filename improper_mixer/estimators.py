@@ -1,0 +1,206 @@
+"""Gradient estimators for :class:`improper_mixer.learners.SoftmaxPG`.
+
+Each estimator answers two questions for one iteration:
+
+``plan(theta, rng) -> (thetas (n, M), keys (n,))``
+    which parameters to roll out, and which episodes share random numbers (same key);
+``gradient(theta, plans, results, gamma) -> g (M,)``
+    the estimate of grad_theta V^{pi_theta}(mu) from the finished episodes.
+
+* :class:`ExactGradient`: the oracle of Algorithm 1 (finite MDPs, :mod:`improper_mixer.exact`).
+* :class:`GradEst`: Algorithm 4 as written (u uniform on the unit sphere, #runs perturbations,
+  #rollouts episodes each, g = (1/#runs) sum_i mr(i) u_i M / alpha, eq. (7)); optionally the
+  cartpole appendix's rescaling g <- c g / ||g||; optionally two-sided (antithetic
+  theta +- alpha u with common random numbers), whose difference cancels the noise the two
+  rollouts share.
+* :class:`ScoreFunction`: likelihood-ratio estimator using the controller indices actually
+  sampled: grad log P(trajectory) = sum_t (e_{m_t} - pi) because only the controller draws depend
+  on theta. With reward-to-go and a leave-one-out baseline it is unbiased for the gradient of the
+  truncated return and needs no perturbation at all.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .policy import softmax
+
+__all__ = ['GradientEstimator', 'ExactGradient', 'GradEst', 'ScoreFunction', 'ESTIMATORS',
+           'unit_sphere']
+
+ESTIMATORS = ('exact', 'paper', 'two-sided', 'score')
+
+
+def unit_sphere(rng: np.random.Generator, n: int, dim: int) -> np.ndarray:
+    """n directions uniform on the unit sphere S^{dim-1} (normalised Gaussians)."""
+    u = rng.standard_normal((n, dim))
+    return u / np.linalg.norm(u, axis=1, keepdims=True)
+
+
+def _positive_int(value, name):
+    if int(value) != value or value < 1:
+        raise ValueError(f'{name} must be a positive integer, got {value}')
+    return int(value)
+
+
+class GradientEstimator:
+    """Base class; see the module docstring for the two methods."""
+
+    name = 'base'
+
+    def plan(self, theta, rng):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def gradient(self, theta, plans, results, gamma):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class ExactGradient(GradientEstimator):
+    """Exact value gradient from an oracle ``gradient_fn(theta) -> (M,)`` (Algorithm 1).
+
+    It plans no rollouts: telling an empty result list performs the update.
+    """
+
+    name = 'exact'
+
+    def __init__(self, gradient_fn):
+        if not callable(gradient_fn):
+            raise ValueError('gradient_fn must be callable: theta -> grad V(theta)')
+        self.gradient_fn = gradient_fn
+
+    def plan(self, theta, rng):
+        return np.zeros((0, len(theta))), np.zeros(0, dtype=np.int64)
+
+    def gradient(self, theta, plans, results, gamma):
+        return np.asarray(self.gradient_fn(theta), dtype=np.float64)
+
+
+class GradEst(GradientEstimator):
+    """Algorithm 4 (GradEst) and its two-sided, common-random-number variant.
+
+    Parameters
+    ----------
+    runs : int
+        #runs, the number of perturbation directions u_i.
+    rollouts : int
+        #rollouts, episodes per perturbed parameter.
+    alpha : float, optional
+        Perturbation radius; default 1/sqrt(#runs) as in the paper's appendix.
+    rescale : float, optional
+        If given, return rescale * g / ||g|| (the cartpole appendix uses 10).
+    two_sided : bool
+        Roll out theta + alpha u and theta - alpha u and use (mr+ - mr-)/2 instead of mr.
+    common_random_numbers : bool
+        With two_sided, rollout l of theta + alpha u and of theta - alpha u share their random
+        numbers (same noise key), so their difference carries only the effect of the perturbation.
+    """
+
+    def __init__(self, runs=10, rollouts=10, alpha=None, rescale=None, two_sided=False,
+                 common_random_numbers=False):
+        self.runs = _positive_int(runs, 'runs')
+        self.rollouts = _positive_int(rollouts, 'rollouts')
+        if alpha is None:
+            alpha = 1.0 / np.sqrt(self.runs)
+        if not (np.isfinite(alpha) and alpha > 0):
+            raise ValueError(f'alpha (perturbation radius) must be positive, got {alpha}')
+        self.alpha = float(alpha)
+        if rescale is not None and not (np.isfinite(rescale) and rescale > 0):
+            raise ValueError(f'rescale must be positive or None, got {rescale}')
+        self.rescale = None if rescale is None else float(rescale)
+        self.two_sided = bool(two_sided)
+        self.common_random_numbers = bool(common_random_numbers)
+        self.name = 'two-sided' if two_sided else 'paper'
+        self._u = None
+
+    def plan(self, theta, rng):
+        m = len(theta)
+        u = unit_sphere(rng, self.runs, m)
+        self._u = u
+        signs = (1.0, -1.0) if self.two_sided else (1.0,)
+        thetas, keys = [], []
+        key = 0
+        for i in range(self.runs):
+            for s_idx, s in enumerate(signs):
+                for l in range(self.rollouts):
+                    thetas.append(theta + s * self.alpha * u[i])
+                    if self.common_random_numbers:
+                        # rollout l of +u and -u share a key; distinct across runs and rollouts
+                        keys.append((i * self.rollouts) + l)
+                    else:
+                        keys.append(key)
+                    key += 1
+        return np.array(thetas), np.array(keys, dtype=np.int64)
+
+    def gradient(self, theta, plans, results, gamma):
+        m = len(theta)
+        returns = np.array([r['return'] for r in results])
+        u = self._u  # the directions drawn by plan() for this iteration
+        per_run = returns.reshape(self.runs, 2 if self.two_sided else 1, self.rollouts).mean(axis=2)
+        mr = 0.5 * (per_run[:, 0] - per_run[:, 1]) if self.two_sided else per_run[:, 0]
+        # eq. (7): grad V ~ E[V(theta + alpha u) u] M / alpha, averaged over the runs
+        g = (mr[:, None] * u).mean(axis=0) * m / self.alpha
+        if self.rescale is not None:
+            norm = np.linalg.norm(g)
+            if norm > 0:
+                g = self.rescale * g / norm
+        return g
+
+
+class ScoreFunction(GradientEstimator):
+    """Likelihood-ratio (score-function) estimator with reward-to-go and a baseline.
+
+    For episodes played at theta, grad_theta log P(trajectory) = sum_t (e_{m_t} - pi_t) over the
+    ticks where a controller was drawn, where pi_t is softmax(theta) renormalised over the
+    controllers available at that tick. The reward of tick t' only depends on draws at t <= t', so
+    g = mean_episodes sum_t (e_{m_t} - pi_t) (G_t - b_t) with G_t = sum_{t'>=t} gamma^t' r_t'. The
+    baseline b_t is the mean of G_t over the *other* episodes of the batch (leave-one-out), which
+    keeps the estimate unbiased. Without per-tick rewards the whole return multiplies the summed
+    score.
+
+    Parameters
+    ----------
+    episodes : int
+        Episodes per update (>= 2 for the leave-one-out baseline).
+    baseline : bool
+        Use the leave-one-out baseline.
+    """
+
+    name = 'score'
+
+    def __init__(self, episodes=10, baseline=True):
+        self.episodes = _positive_int(episodes, 'episodes')
+        self.baseline = bool(baseline) and self.episodes >= 2
+
+    def plan(self, theta, rng):
+        return np.repeat(np.asarray(theta)[None], self.episodes, axis=0), np.arange(self.episodes)
+
+    def gradient(self, theta, plans, results, gamma):
+        p = softmax(theta)
+        m = len(theta)
+        if any('selections' not in r for r in results):
+            raise ValueError('the score estimator needs the selected controllers of every episode')
+        sel = np.stack([np.asarray(r['selections'], dtype=np.int64) for r in results])
+        n, horizon = sel.shape
+        sampled = np.stack([np.asarray(r['sampled'], dtype=bool) if 'sampled' in r else sel[i] >= 0
+                            for i, r in enumerate(results)]) & (sel >= 0)
+        # score of each tick: e_m - pi (renormalised over the available controllers)
+        if all('available' in r for r in results):
+            avail = np.stack([np.asarray(r['available'], dtype=bool) for r in results])
+            q = np.where(avail, p, 0.0)
+            tot = q.sum(axis=-1, keepdims=True)
+            q = np.divide(q, tot, out=np.zeros_like(q), where=tot > 0)
+        else:
+            q = np.broadcast_to(p, (n, horizon, m))
+        onehot = np.zeros((n, horizon, m))
+        np.put_along_axis(onehot, np.clip(sel, 0, m - 1)[..., None], 1.0, axis=-1)
+        scores = (onehot - q) * sampled[..., None]
+        if all('rewards' in r for r in results):
+            rew = np.stack([np.asarray(r['rewards'], dtype=np.float64) for r in results])
+            disc = gamma ** np.arange(horizon)
+            # reward-to-go G_t = sum_{t' >= t} gamma^t' r_t'
+            togo = np.cumsum((rew * disc)[:, ::-1], axis=1)[:, ::-1]
+        else:
+            ret = np.array([r['return'] for r in results])
+            togo = np.repeat(ret[:, None], horizon, axis=1)
+        if self.baseline:
+            togo = togo - (togo.sum(axis=0, keepdims=True) - togo) / (n - 1)
+        return (scores * togo[..., None]).sum(axis=1).mean(axis=0)

@@ -1,0 +1,339 @@
+"""Learners of the mixture weights, with one ask/tell interface.
+
+``ask()`` gives the parameters to roll out next (a :class:`RolloutPlan`), ``tell(...)`` takes each
+finished episode's return (and, for the score estimator, the controller indices sampled in it);
+the learner decides when it has enough episodes to update theta. The learner owns neither the
+plant nor the loop, so the offline batch runner and the ROS mixer node drive the *same* object.
+
+* :class:`SoftmaxPG`: softmax policy gradient ascent theta <- theta + eta * g (Algorithm 1 with
+  an exact gradient oracle; Algorithm 3, SPGE, with the GradEst estimate of Algorithm 4; and the
+  score-function estimator we add). The gradient estimators live in
+  :mod:`improper_mixer.estimators`.
+* :class:`ProjectionFreePG`: Algorithm 2 for bandits-over-bandits, on the simplex directly.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import estimators as est
+from .policy import softmax, validate_probabilities, validate_theta
+from .streams import LEARNER, seed_sequence
+
+__all__ = ['RolloutPlan', 'SoftmaxPG', 'ProjectionFreePG', 'theorem_5_1_step_size', 'make_learner']
+
+
+def theorem_5_1_step_size(gamma: float) -> float:
+    """eta = (1-gamma)^2 / (7 gamma^2 + 4 gamma + 5), the step size of Theorem 5.1."""
+    _check_gamma(gamma)
+    return (1.0 - gamma) ** 2 / (7.0 * gamma ** 2 + 4.0 * gamma + 5.0)
+
+
+def _check_gamma(gamma):
+    if not (0.0 < float(gamma) < 1.0):
+        raise ValueError(f'gamma must lie in (0, 1), got {gamma}')
+
+
+@dataclass(frozen=True)
+class RolloutPlan:
+    """One episode to play: the parameters, the mixture they induce, and its noise key.
+
+    ``noise_key`` indexes the episode's block of the selection stream (and of the plant stream
+    when the runner uses common random numbers); episodes sharing a key see the same uniforms.
+    """
+
+    theta: np.ndarray
+    probabilities: np.ndarray
+    noise_key: int
+    index: int  # position within the current iteration
+
+
+@dataclass
+class UpdateRecord:
+    iteration: int
+    theta: np.ndarray
+    probabilities: np.ndarray
+    gradient: np.ndarray
+    mean_return: float
+    episodes: int
+
+
+class _PlannedLearner:
+    """Shared ask/tell bookkeeping: a plan of episodes per iteration, results collected in order."""
+
+    def __init__(self, n_controllers: int, seed: int = 0, trial: int = 0):
+        if int(n_controllers) != n_controllers or n_controllers < 1:
+            raise ValueError(f'n_controllers must be a positive integer, got {n_controllers}')
+        self.n_controllers = int(n_controllers)
+        self.seed = int(seed)
+        self.trial = int(trial)
+        self.rng = np.random.default_rng(seed_sequence(seed, LEARNER, trial))
+        self.iteration = 0
+        self.next_key = 0
+        self.history: list[UpdateRecord] = []
+        self._plan: list[RolloutPlan] | None = None
+        self._asked = 0
+        self._results: list[dict] = []
+
+    # -- planning -------------------------------------------------------------------------------
+    def _make_plan(self) -> list[RolloutPlan]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _ensure_plan(self):
+        if self._plan is None:
+            self._plan = self._make_plan()
+            self._asked = 0
+            self._results = []
+
+    @property
+    def episodes_per_update(self) -> int:
+        self._ensure_plan()
+        return len(self._plan)
+
+    def ask(self) -> RolloutPlan:
+        """The next episode to roll out in the current iteration."""
+        self._ensure_plan()
+        if self._asked >= len(self._plan):
+            raise RuntimeError('all episodes of this iteration were asked for; tell() their results first')
+        plan = self._plan[self._asked]
+        self._asked += 1
+        return plan
+
+    def ask_batch(self) -> list[RolloutPlan]:
+        """Every episode of the current iteration not yet asked for (the offline batch path)."""
+        self._ensure_plan()
+        plans = self._plan[self._asked:]
+        self._asked = len(self._plan)
+        return plans
+
+    def tell(self, returns, selections=None, rewards=None, sampled=None, available=None):
+        """Record finished episodes, in the order they were asked for; update when complete.
+
+        Parameters
+        ----------
+        returns : array_like, shape (n,)
+            Discounted return of each episode.
+        selections : array_like of int, shape (n, T), optional
+            Controller applied at each tick (-1 after the episode ended).
+        rewards : array_like, shape (n, T), optional
+            Per-tick rewards (0 after the episode ended), for reward-to-go in the score estimator.
+        sampled : array_like of bool, shape (n, T), optional
+            Ticks where the controller was drawn afresh (False while a dwell holds it).
+        available : array_like of bool, shape (n, T, M), optional
+            Controllers that could be drawn at each tick (a masked controller is not).
+
+        Returns
+        -------
+        UpdateRecord or None
+            The update made, if these episodes completed the iteration.
+        """
+        self._ensure_plan()
+        returns = np.atleast_1d(np.asarray(returns, dtype=np.float64))
+        n = returns.shape[0]
+        if not np.all(np.isfinite(returns)):
+            raise ValueError(f'returns must be finite, got {returns}')
+        if len(self._results) + n > self._asked:
+            raise ValueError(f'told {len(self._results) + n} episodes but only {self._asked} were asked for')
+        extras = {'selections': selections, 'rewards': rewards, 'sampled': sampled, 'available': available}
+        arrays = {}
+        for key, value in extras.items():
+            if value is not None:
+                value = np.asarray(value)
+                if value.ndim == (2 if key != 'available' else 3) - 1:
+                    value = value[None]
+                if value.shape[0] != n:
+                    raise ValueError(f'{key} has {value.shape[0]} episodes but returns has {n}')
+                arrays[key] = value
+        for i in range(n):
+            self._results.append({'return': returns[i], **{k: v[i] for k, v in arrays.items()}})
+        if len(self._results) == len(self._plan):
+            return self._update()
+        return None
+
+    def _finish_iteration(self, gradient, new_theta_probs, theta):
+        mean_return = float(np.mean([r['return'] for r in self._results])) if self._results else float('nan')
+        record = UpdateRecord(self.iteration + 1, np.array(theta), np.array(new_theta_probs),
+                              np.asarray(gradient, dtype=np.float64), mean_return, len(self._results))
+        self.history.append(record)
+        self.iteration += 1
+        self._plan = None
+        self._asked = 0
+        self._results = []
+        return record
+
+    # -- checkpoints -----------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything needed to resume after the last completed update (JSON-serialisable)."""
+        return {
+            'class': type(self).__name__,
+            'iteration': self.iteration,
+            'next_key': self.next_key,
+            'rng': copy.deepcopy(self.rng.bit_generator.state),
+            'params': self._params_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if state.get('class') != type(self).__name__:
+            raise ValueError(f"checkpoint is for {state.get('class')}, not {type(self).__name__}")
+        self.iteration = int(state['iteration'])
+        self.next_key = int(state['next_key'])
+        self.rng.bit_generator.state = state['rng']
+        self._load_params(state['params'])
+        self._plan = None
+        self._asked = 0
+        self._results = []
+
+
+class SoftmaxPG(_PlannedLearner):
+    """Softmax policy gradient over the mixture weights theta (Algorithms 1 and 3).
+
+    Parameters
+    ----------
+    n_controllers : int
+        Number M of base controllers.
+    estimator : GradientEstimator
+        :class:`~improper_mixer.estimators.ExactGradient`, :class:`~improper_mixer.estimators.GradEst`
+        (paper, optionally two-sided with common random numbers) or
+        :class:`~improper_mixer.estimators.ScoreFunction`.
+    learning_rate : float, optional
+        Step size eta (> 0). Constant, which also lets the learner track a drifting plant. Default:
+        Theorem 5.1's (1-gamma)^2/(7 gamma^2+4 gamma+5).
+    gamma : float
+        Discount factor in (0, 1).
+    theta0 : float or array_like
+        Initial weights; the paper initialises every theta_m = 1.
+    seed, trial : int
+        Seed of the learner's own stream (the perturbation directions u).
+    """
+
+    def __init__(self, n_controllers, estimator, learning_rate=None, gamma=0.9, theta0=1.0,
+                 seed=0, trial=0):
+        super().__init__(n_controllers, seed, trial)
+        _check_gamma(gamma)
+        self.gamma = float(gamma)
+        if learning_rate is None:
+            learning_rate = theorem_5_1_step_size(gamma)
+        if not (np.isfinite(learning_rate) and learning_rate > 0):
+            raise ValueError(f'learning_rate must be a positive finite number, got {learning_rate}')
+        self.learning_rate = float(learning_rate)
+        if not isinstance(estimator, est.GradientEstimator):
+            raise ValueError(f'estimator must be a GradientEstimator, got {estimator!r}')
+        self.estimator = estimator
+        theta = np.broadcast_to(np.asarray(theta0, dtype=np.float64), (self.n_controllers,)).copy()
+        self.theta = validate_theta(theta, 'theta0')
+
+    @property
+    def probabilities(self) -> np.ndarray:
+        return softmax(self.theta)
+
+    def _make_plan(self):
+        thetas, keys = self.estimator.plan(self.theta, self.rng)
+        base = self.next_key
+        self.next_key += int(keys.max()) + 1 if keys.size else 0
+        return [RolloutPlan(thetas[i], softmax(thetas[i]), base + int(keys[i]), i) for i in range(len(thetas))]
+
+    def _update(self):
+        g = self.estimator.gradient(self.theta, self._plan, self._results, self.gamma)
+        g = np.asarray(g, dtype=np.float64)
+        if not np.all(np.isfinite(g)):
+            raise FloatingPointError(f'gradient estimate is not finite: {g}')
+        self.theta = self.theta + self.learning_rate * g
+        return self._finish_iteration(g, softmax(self.theta), self.theta)
+
+    def _params_state(self):
+        return {'theta': self.theta.tolist()}
+
+    def _load_params(self, params):
+        self.theta = validate_theta(np.asarray(params['theta']), 'checkpoint theta')
+
+
+class ProjectionFreePG(_PlannedLearner):
+    """Projection-free policy gradient for bandits-over-bandits (Algorithm 2).
+
+    The mixture is parameterised directly by pi on the simplex. Each round plays one controller
+    m_t ~ pi_t and receives a reward R in [0, 1]; every m other than the current leader
+    m_* = argmax pi_t gets the importance-weighted step with the per-controller rate
+    alpha * pi_t(m)^2 (Sec. 5.2), which keeps pi inside the simplex, and the leader takes the
+    remaining mass.
+
+    Parameters
+    ----------
+    n_controllers : int
+    alpha : float in (0, 1)
+        The rate constant; Theorem 5.2 needs it small compared with the reward gaps.
+    """
+
+    def __init__(self, n_controllers, alpha=0.1, seed=0, trial=0):
+        super().__init__(n_controllers, seed, trial)
+        if not (0.0 < alpha < 1.0):
+            raise ValueError(f'alpha must lie in (0, 1), got {alpha}')
+        self.alpha = float(alpha)
+        self.pi = np.full(self.n_controllers, 1.0 / self.n_controllers)
+
+    @property
+    def probabilities(self) -> np.ndarray:
+        return self.pi.copy()
+
+    @property
+    def theta(self) -> np.ndarray:
+        # The direct parameterisation: theta is pi itself.
+        return self.pi.copy()
+
+    def _make_plan(self):
+        key = self.next_key
+        self.next_key += 1
+        return [RolloutPlan(self.pi.copy(), self.pi.copy(), key, 0)]
+
+    def _update(self):
+        (result,) = self._results
+        if 'selections' not in result:
+            raise ValueError('ProjectionFreePG.tell needs the selected controller (selections)')
+        m_t = int(np.asarray(result['selections']).ravel()[0])
+        reward = float(result['return'])
+        if not (0.0 <= reward <= 1.0):
+            raise ValueError(f'Algorithm 2 needs rewards in [0, 1], got {reward}')
+        pi = self.pi
+        leader = int(np.argmax(pi))
+        # Importance-weighted reward estimates R 1{m_t = m} / pi(m) (eq. (8)).
+        hat = np.zeros_like(pi)
+        hat[m_t] = reward / pi[m_t]
+        step = self.alpha * pi ** 2 * (hat - hat[leader])
+        new = pi + step
+        new[leader] = 0.0
+        new[leader] = 1.0 - new.sum()
+        self.pi = validate_probabilities(np.clip(new, 0.0, 1.0) / np.clip(new, 0.0, 1.0).sum(), 'pi')
+        return self._finish_iteration(step, self.pi, self.pi)
+
+    def _params_state(self):
+        return {'pi': self.pi.tolist()}
+
+    def _load_params(self, params):
+        self.pi = validate_probabilities(np.asarray(params['pi']), 'checkpoint pi')
+
+
+def make_learner(n_controllers: int, estimator: str = 'score', *, gamma: float = 0.9,
+                 learning_rate: float | None = None, seed: int = 0, trial: int = 0,
+                 runs: int = 10, rollouts: int = 10, alpha: float | None = None,
+                 rescale: float | None = None, episodes: int = 10, theta0=1.0,
+                 common_random_numbers: bool = True, gradient_fn=None) -> SoftmaxPG:
+    """Build a :class:`SoftmaxPG` from the names used in config files and on the command line.
+
+    ``estimator`` is one of ``exact`` (needs ``gradient_fn``), ``paper`` (GradEst, Algorithm 4),
+    ``two-sided`` (antithetic GradEst with common random numbers) or ``score``.
+    """
+    if estimator == 'exact':
+        if gradient_fn is None:
+            raise ValueError("estimator 'exact' needs a gradient oracle (only finite MDPs have one)")
+        e = est.ExactGradient(gradient_fn)
+    elif estimator in ('paper', 'two-sided'):
+        e = est.GradEst(runs=runs, rollouts=rollouts, alpha=alpha, rescale=rescale,
+                        two_sided=(estimator == 'two-sided'),
+                        common_random_numbers=common_random_numbers and estimator == 'two-sided')
+    elif estimator == 'score':
+        e = est.ScoreFunction(episodes=episodes)
+    else:
+        raise ValueError(f"estimator must be one of {list(est.ESTIMATORS)}, got {estimator!r}")
+    return SoftmaxPG(n_controllers, e, learning_rate=learning_rate, gamma=gamma, theta0=theta0,
+                     seed=seed, trial=trial)

@@ -1,0 +1,78 @@
+"""The improper mixture policy over M base controllers (paper Sec. 3, eq. (5)).
+
+The policy pi_theta picks controller m with probability softmax(theta)_m, independently at every
+tick, and applies that controller's action. Everything here is vectorised over a leading batch
+axis and is shared by the offline rollouts and the ROS mixer node, so both sample the same
+controller from the same uniform number.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    'softmax', 'cumulative', 'sample_index', 'score', 'validate_theta', 'validate_probabilities',
+]
+
+
+def validate_theta(theta, name: str = 'theta') -> np.ndarray:
+    """Return ``theta`` as a float64 array, refusing non-finite entries with a clear error."""
+    theta = np.asarray(theta, dtype=np.float64)
+    if theta.ndim < 1 or theta.shape[-1] < 1:
+        raise ValueError(f'{name} must have at least one controller entry, got shape {theta.shape}')
+    if not np.all(np.isfinite(theta)):
+        raise ValueError(f'{name} must be finite, got {theta}')
+    return theta
+
+
+def validate_probabilities(probabilities, name: str = 'probabilities') -> np.ndarray:
+    """Return a probability vector (or batch) after checking it lies on the simplex."""
+    p = np.asarray(probabilities, dtype=np.float64)
+    if p.ndim < 1 or p.shape[-1] < 1:
+        raise ValueError(f'{name} must have at least one entry, got shape {p.shape}')
+    if not np.all(np.isfinite(p)) or np.any(p < 0):
+        raise ValueError(f'{name} must be finite and non-negative, got {p}')
+    if not np.allclose(p.sum(axis=-1), 1.0, atol=1e-9):
+        raise ValueError(f'{name} must sum to 1 along the last axis, got sums {p.sum(axis=-1)}')
+    return p
+
+
+def softmax(theta) -> np.ndarray:
+    """Numerically stable softmax along the last axis (eq. (5) of the paper).
+
+    Subtracting the maximum keeps exp() from overflowing for large weights; the result is
+    unchanged because softmax is invariant to adding a constant to every entry.
+    """
+    theta = np.asarray(theta, dtype=np.float64)
+    z = theta - theta.max(axis=-1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def cumulative(probabilities) -> np.ndarray:
+    """Cumulative distribution along the last axis, the table :func:`sample_index` inverts."""
+    return np.cumsum(np.asarray(probabilities, dtype=np.float64), axis=-1)
+
+
+def sample_index(cdf, u) -> np.ndarray:
+    """Invert a cumulative table: the controller index m with cdf[m-1] <= u < cdf[m].
+
+    ``cdf`` has shape (..., M) and ``u`` shape (...) of uniforms in [0, 1). Counting the entries
+    of cdf[:-1] that are <= u is the same inverse-CDF draw whether it runs on one episode (the
+    mixer node) or on a batch (offline rollouts), so both pick the same index from the same u.
+    Rounding that leaves cdf[-1] slightly below 1 can never produce an index past M-1.
+    """
+    cdf = np.asarray(cdf, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    return np.sum(u[..., None] >= cdf[..., :-1], axis=-1).astype(np.int64)
+
+
+def score(theta, m) -> np.ndarray:
+    """Score of the softmax policy, d/dtheta log softmax(theta)_m = e_m - softmax(theta).
+
+    ``m`` may be an integer array; the result has shape m.shape + (M,).
+    """
+    p = softmax(theta)
+    m = np.asarray(m)
+    onehot = np.zeros(m.shape + (p.shape[-1],))
+    np.put_along_axis(onehot, m[..., None], 1.0, axis=-1)
+    return onehot - p

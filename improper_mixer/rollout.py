@@ -1,0 +1,176 @@
+"""Offline rollouts of the improper policy over a batch of plants, at numpy speed.
+
+:func:`rollout` plays B episodes at once: each tick it draws a controller per episode from its
+mixture (inverse CDF of a uniform from the selection stream), applies that controller's action,
+steps the plant and accumulates the discounted return. :class:`OfflineRunner` drives one or more
+learners (one per trial) through iterations, laying every trial's episodes side by side in one
+batch. The random numbers come from :mod:`improper_mixer.streams` blocks so that a lockstep ROS
+graph, which replays the same blocks one tick at a time, reproduces these runs exactly.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .plant import BatchPlant, check_controllers, noise_stride
+from .policy import cumulative, sample_index
+from .streams import PLANT, SELECTION, BlockStream
+
+__all__ = ['EpisodeBatch', 'rollout', 'OfflineRunner', 'accumulate_return']
+
+
+def accumulate_return(ret, discount, reward, gamma):
+    """One tick of the discounted return: ret + discount * reward, and the next discount.
+
+    The mixer node calls this per tick with scalars; :func:`rollout` with arrays. Same operations
+    in the same order, so both produce the same floating-point return.
+    """
+    return ret + discount * reward, discount * gamma
+
+
+@dataclass
+class EpisodeBatch:
+    """Results of B episodes of at most T ticks."""
+
+    returns: np.ndarray      # (B,) discounted returns
+    rewards: np.ndarray      # (B, T) per-tick rewards, 0 after the episode ended
+    selections: np.ndarray   # (B, T) controller applied at each tick, -1 after the end
+    sampled: np.ndarray      # (B, T) True where the controller was drawn afresh
+    lengths: np.ndarray      # (B,) ticks played
+    terminated: np.ndarray   # (B,) ended in a terminal state before T ticks
+
+    @property
+    def steps(self) -> int:
+        return int(self.lengths.sum())
+
+
+def rollout(plant: BatchPlant, controllers, probabilities, episode_length: int, gamma: float,
+            plant_noise, selection_uniforms, dwell_ticks: int = 1, episodes=None) -> EpisodeBatch:
+    """Play B episodes of the improper policy.
+
+    Parameters
+    ----------
+    plant : BatchPlant
+    controllers : sequence of Controller, length M
+    probabilities : array_like, shape (B, M)
+        Each episode's mixture over the controllers.
+    episode_length : int
+        T, ticks per episode (an episode ends earlier at a terminal state).
+    gamma : float
+        Discount factor.
+    plant_noise : array_like, shape (B, start_noise_dim + T * step_noise_dim)
+    selection_uniforms : array_like, shape (B, T)
+    dwell_ticks : int
+        Draw a controller only every ``dwell_ticks`` ticks and hold it in between (the paper's
+        closing suggestion of switching less often than every round).
+    episodes : array_like of int, optional
+        Global episode indices (for plants with schedules).
+    """
+    probabilities = np.atleast_2d(np.asarray(probabilities, dtype=np.float64))
+    b, m = probabilities.shape
+    if len(controllers) != m:
+        raise ValueError(f'{len(controllers)} controllers but probabilities have {m} columns')
+    if episode_length < 1:
+        raise ValueError(f'episode_length must be >= 1, got {episode_length}')
+    if dwell_ticks < 1:
+        raise ValueError(f'dwell_ticks must be >= 1, got {dwell_ticks}')
+    plant_noise = np.asarray(plant_noise, dtype=np.float64)
+    if plant_noise.shape != (b, noise_stride(plant, episode_length)):
+        raise ValueError(f'plant_noise must have shape {(b, noise_stride(plant, episode_length))}, '
+                         f'got {plant_noise.shape}')
+    selection_uniforms = np.asarray(selection_uniforms, dtype=np.float64)
+    d0, d = plant.start_noise_dim, plant.step_noise_dim
+
+    states = plant.reset(plant_noise[:, :d0], episodes)
+    cdf = cumulative(probabilities)
+    rows = np.arange(b)
+    ret = np.zeros(b)
+    discount = 1.0
+    alive = np.ones(b, dtype=bool)
+    rewards = np.zeros((b, episode_length))
+    selections = np.full((b, episode_length), -1, dtype=np.int64)
+    sampled = np.zeros((b, episode_length), dtype=bool)
+    lengths = np.zeros(b, dtype=np.int64)
+    chosen = np.zeros(b, dtype=np.int64)
+    for t in range(episode_length):
+        if t % dwell_ticks == 0:
+            chosen = sample_index(cdf, selection_uniforms[:, t])
+            sampled[:, t] = alive
+        actions = np.stack([c.act(states) for c in controllers])  # (M, B, action_dim)
+        states, r, term = plant.step(actions[chosen, rows], plant_noise[:, d0 + t * d:d0 + (t + 1) * d])
+        r = np.where(alive, r, 0.0)
+        ret, discount = accumulate_return(ret, discount, r, gamma)
+        rewards[:, t] = r
+        selections[:, t] = np.where(alive, chosen, -1)
+        lengths += alive
+        alive &= ~np.asarray(term, dtype=bool)
+        if not alive.any():
+            break
+    return EpisodeBatch(ret, rewards, selections, sampled, lengths, lengths < episode_length)
+
+
+class OfflineRunner:
+    """Drives learners (one per trial) through iterations of batched rollouts.
+
+    Parameters
+    ----------
+    plant : BatchPlant
+        A plant object; its batch size follows the noise arrays it is given.
+    controllers : sequence of Controller
+    episode_length, gamma, dwell_ticks : see :func:`rollout`
+    seed : int
+        The run's seed: trial t uses streams ``(seed, t)``.
+    common_random_numbers : bool
+        If True, episodes with the same noise key also share the plant's noise block (only
+        possible offline; a ROS simulator draws block k for its k-th reset). If False, the plant
+        block is the global episode index, exactly as a lockstep simulator node draws it.
+    """
+
+    def __init__(self, plant: BatchPlant, controllers, episode_length: int, gamma: float, seed: int = 0,
+                 n_trials: int = 1, dwell_ticks: int = 1, common_random_numbers: bool = False):
+        self.plant = plant
+        self.controllers = check_controllers(controllers)
+        self.episode_length = int(episode_length)
+        self.gamma = float(gamma)
+        self.dwell_ticks = int(dwell_ticks)
+        self.common_random_numbers = bool(common_random_numbers)
+        stride = noise_stride(plant, self.episode_length)
+        self.plant_streams = [BlockStream(seed, PLANT, stride, t) for t in range(n_trials)]
+        self.selection_streams = [BlockStream(seed, SELECTION, self.episode_length, t) for t in range(n_trials)]
+        self.episodes_done = np.zeros(n_trials, dtype=np.int64)
+        self.env_steps = 0
+
+    def iterate(self, learners):
+        """Run one iteration of every learner; returns the list of their update records."""
+        if len(learners) != len(self.plant_streams):
+            raise ValueError(f'{len(learners)} learners for {len(self.plant_streams)} trials')
+        plans = [lr.ask_batch() for lr in learners]
+        probs, pnoise, unif, eps, owner = [], [], [], [], []
+        for t, trial_plans in enumerate(plans):
+            if not trial_plans:
+                continue
+            keys = np.array([p.noise_key for p in trial_plans])
+            ids = self.episodes_done[t] + np.arange(len(trial_plans))
+            self.episodes_done[t] += len(trial_plans)
+            pnoise.append(self.plant_streams[t].blocks(keys if self.common_random_numbers else ids))
+            unif.append(self.selection_streams[t].blocks(keys))
+            probs.append(np.array([p.probabilities for p in trial_plans]))
+            eps.append(ids)
+            owner.append(np.full(len(trial_plans), t))
+        batch = None
+        if probs:
+            batch = rollout(self.plant, self.controllers, np.concatenate(probs), self.episode_length,
+                            self.gamma, np.concatenate(pnoise), np.concatenate(unif),
+                            self.dwell_ticks, np.concatenate(eps))
+            self.env_steps += batch.steps
+            owner = np.concatenate(owner)
+        records = []
+        for t, lr in enumerate(learners):
+            if not plans[t]:
+                records.append(lr.tell([]))
+                continue
+            idx = owner == t
+            records.append(lr.tell(batch.returns[idx], selections=batch.selections[idx],
+                                   rewards=batch.rewards[idx], sampled=batch.sampled[idx]))
+        return records
