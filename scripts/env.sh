@@ -7,11 +7,18 @@ export IMPROPER_MIXER_ROOT
 export HOME="${HOME:-$IMPROPER_MIXER_ROOT}"
 export ROS_LOG_DIR="${ROS_LOG_DIR:-$IMPROPER_MIXER_ROOT/log/ros}"
 export MPLBACKEND=Agg
+case $- in *u*) _im_nounset=1; set +u ;; *) _im_nounset=0 ;; esac
 # shellcheck disable=SC1091
 . "$IMPROPER_MIXER_ROOT/.venv/bin/activate"
+[ "$_im_nounset" = 1 ] && set -u
+unset _im_nounset
 # The wheels install a full ament prefix into the venv; install/setup.bash does not add it.
 export AMENT_PREFIX_PATH="$VIRTUAL_ENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
 if [ -f "$IMPROPER_MIXER_ROOT/install/setup.bash" ]; then
+  # colcon's setup scripts read unset variables: relax `set -u` while sourcing them.
+  case $- in *u*) _im_nounset=1; set +u ;; *) _im_nounset=0 ;; esac
   # shellcheck disable=SC1091
   . "$IMPROPER_MIXER_ROOT/install/setup.bash"
+  [ "$_im_nounset" = 1 ] && set -u
+  unset _im_nounset
 fi
