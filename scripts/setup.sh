@@ -21,7 +21,7 @@ mkdir -p log build install
 touch .venv/COLCON_IGNORE log/COLCON_IGNORE build/COLCON_IGNORE install/COLCON_IGNORE
 # shellcheck disable=SC1091
 . scripts/env.sh
-colcon build --base-paths "$root" --build-base "$root/build" --install-base "$root/install" \
+colcon build --symlink-install --base-paths "$root" --build-base "$root/build" --install-base "$root/install" \
   --event-handlers console_direct- >"$root/log/colcon-build.log" 2>&1 \
   || { cat "$root/log/colcon-build.log"; echo "colcon build failed" >&2; exit 1; }
 # The project's commands on the venv's PATH: thin wrappers that enter the ROS environment first.

@@ -1,0 +1,41 @@
+"""Shared test fixtures: isolated ROS 2 domains and the project's environment."""
+from __future__ import annotations
+
+import itertools
+import os
+import pathlib
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+# Never let DDS discovery leave this machine, whatever the caller's environment says.
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('HOME', str(ROOT))
+os.environ.setdefault('ROS_LOG_DIR', str(ROOT / 'log' / 'ros'))
+os.environ.setdefault('MPLBACKEND', 'Agg')
+
+# Each test graph gets its own domain: pytest-xdist workers and repeated runs do not collide.
+_DOMAINS = itertools.count(1 + (os.getpid() * 7) % 90)
+
+
+@pytest.fixture
+def ros_domain(monkeypatch):
+    """A fresh ROS_DOMAIN_ID (1..100) for this test, exported to child processes."""
+    domain = 1 + (next(_DOMAINS) - 1) % 100
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
+    return domain
+
+
+@pytest.fixture
+def install_exe():
+    """Path of an executable that colcon installed (what `ros2 run improper_mixer X` runs)."""
+    def _exe(name: str) -> str:
+        path = ROOT / 'install' / 'improper_mixer' / 'lib' / 'improper_mixer' / name
+        if not path.exists():
+            pytest.fail(f'{path} is missing: run scripts/setup.sh (colcon build) first')
+        return str(path)
+    return _exe
