@@ -74,6 +74,7 @@ class _PlannedLearner:
         self.next_key = 0
         self.history: list[UpdateRecord] = []
         self._plan: list[RolloutPlan] | None = None
+        self._plan_start = None  # (rng state, next_key) before the current plan was drawn
         self._asked = 0
         self._results: list[dict] = []
 
@@ -83,6 +84,9 @@ class _PlannedLearner:
 
     def _ensure_plan(self):
         if self._plan is None:
+            # Drawing the plan advances rng and next_key; a checkpoint taken while the plan is in
+            # progress must hold the state before it, so that resuming replays the same plan.
+            self._plan_start = (self.rng.bit_generator.state, self.next_key)  # a fresh dict
             self._plan = self._make_plan()
             self._asked = 0
             self._results = []
@@ -146,10 +150,16 @@ class _PlannedLearner:
                 if value.shape[0] != n:
                     raise ValueError(f'{key} has {value.shape[0]} episodes but returns has {n}')
                 arrays[key] = value
+        told_before = len(self._results)
         for i in range(n):
             self._results.append({'return': returns[i], **{k: v[i] for k, v in arrays.items()}})
         if len(self._results) == len(self._plan):
-            return self._update()
+            try:
+                return self._update()
+            except Exception:
+                # A refused update leaves the learner as it was, so the episodes can be told again.
+                del self._results[told_before:]
+                raise
         return None
 
     def _finish_iteration(self, gradient, new_theta_probs, theta):
@@ -166,11 +176,15 @@ class _PlannedLearner:
     # -- checkpoints -----------------------------------------------------------------------------
     def state_dict(self) -> dict:
         """Everything needed to resume after the last completed update (JSON-serialisable)."""
+        if self._plan is not None:
+            rng_state, next_key = self._plan_start
+        else:
+            rng_state, next_key = self.rng.bit_generator.state, self.next_key
         return {
             'class': type(self).__name__,
             'iteration': self.iteration,
-            'next_key': self.next_key,
-            'rng': copy.deepcopy(self.rng.bit_generator.state),
+            'next_key': next_key,
+            'rng': copy.deepcopy(rng_state),
             'params': self._params_state(),
         }
 

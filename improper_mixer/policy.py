@@ -59,11 +59,21 @@ def sample_index(cdf, u) -> np.ndarray:
     ``cdf`` has shape (..., M) and ``u`` shape (...) of uniforms in [0, 1). Counting the entries
     of cdf[:-1] that are <= u is the same inverse-CDF draw whether it runs on one episode (the
     mixer node) or on a batch (offline rollouts), so both pick the same index from the same u.
-    Rounding that leaves cdf[-1] slightly below 1 can never produce an index past M-1.
+    Rounding that leaves cdf[-1] slightly below 1 can never produce an index past M-1, and a u
+    beyond the table's last step (possible only through that rounding) goes to the last index of
+    positive probability, never to trailing zero-probability (masked) controllers.
     """
     cdf = np.asarray(cdf, dtype=np.float64)
     u = np.asarray(u, dtype=np.float64)
-    return np.sum(u[..., None] >= cdf[..., :-1], axis=-1).astype(np.int64)
+    idx = np.sum(u[..., None] >= cdf[..., :-1], axis=-1).astype(np.int64)
+    # Only a u >= cdf[-1] (< 1 by rounding) can land on a trailing zero-probability entry: send it
+    # to the last index whose cdf step is positive (M-1 if the table has no step at all).
+    over = u >= cdf[..., -1]
+    if np.any(over):
+        steps = np.diff(cdf, axis=-1, prepend=0.0) > 0
+        last = cdf.shape[-1] - 1 - np.argmax(steps[..., ::-1], axis=-1)
+        idx = np.where(over, np.minimum(idx, last), idx)
+    return idx
 
 
 def score(theta, m) -> np.ndarray:

@@ -84,30 +84,53 @@ def rollout(plant: BatchPlant, controllers, probabilities, episode_length: int, 
 
     states = plant.reset(plant_noise[:, :d0], episodes)
     cdf = cumulative(probabilities)
-    rows = np.arange(b)
+    # Every controller draw of the episode at once: sample_index compares each uniform with its
+    # own episode's table, so drawing all ticks in one call gives the same indices as one call
+    # per tick (the mixer node draws them one tick at a time from the same uniforms).
+    draw_ticks = np.arange(0, episode_length, dwell_ticks)
+    drawn = sample_index(np.broadcast_to(cdf[:, None, :], (b, draw_ticks.size, m)),
+                         selection_uniforms[:, draw_ticks])  # (B, draws)
     ret = np.zeros(b)
     discount = 1.0
     alive = np.ones(b, dtype=bool)
-    rewards = np.zeros((b, episode_length))
-    selections = np.full((b, episode_length), -1, dtype=np.int64)
-    sampled = np.zeros((b, episode_length), dtype=bool)
+    # per-tick records are filled row by row (tick-major, contiguous writes) and transposed at the end
+    rewards = np.zeros((episode_length, b))
+    selections = np.full((episode_length, b), -1, dtype=np.int64)
+    sampled = np.zeros((episode_length, b), dtype=bool)
     lengths = np.zeros(b, dtype=np.int64)
     chosen = np.zeros(b, dtype=np.int64)
+    masks = ()
     for t in range(episode_length):
         if t % dwell_ticks == 0:
-            chosen = sample_index(cdf, selection_uniforms[:, t])
-            sampled[:, t] = alive
-        actions = np.stack([c.act(states) for c in controllers])  # (M, B, action_dim)
-        states, r, term = plant.step(actions[chosen, rows], plant_noise[:, d0 + t * d:d0 + (t + 1) * d])
+            chosen = drawn[:, t // dwell_ticks]
+            sampled[t] = alive
+            masks = None
+        acts = [c.act(states) for c in controllers]
+        if m == 1:
+            action = acts[0]
+        else:
+            if masks is None:  # chosen == k, shaped to broadcast over the action entries
+                shape = (b,) + (1,) * (np.ndim(acts[0]) - 1)
+                masks = [(chosen == k).reshape(shape) for k in range(m - 1)]
+            # Pick each environment's controller's action (a selection: the values are copied
+            # unchanged, exactly what stacking and fancy-indexing gave).
+            action = acts[m - 1]
+            for k in range(m - 2, -1, -1):
+                if np.shape(acts[k]) != np.shape(action):
+                    raise ValueError(f'controller {controllers[k].name!r} returned actions of shape '
+                                     f'{np.shape(acts[k])}, others {np.shape(action)}')
+                action = np.where(masks[k], acts[k], action)
+        states, r, term = plant.step(action, plant_noise[:, d0 + t * d:d0 + (t + 1) * d])
         r = np.where(alive, r, 0.0)
         ret, discount = accumulate_return(ret, discount, r, gamma)
-        rewards[:, t] = r
-        selections[:, t] = np.where(alive, chosen, -1)
+        rewards[t] = r
+        selections[t] = np.where(alive, chosen, -1)
         lengths += alive
         alive &= ~np.asarray(term, dtype=bool)
         if not alive.any():
             break
-    return EpisodeBatch(ret, rewards, selections, sampled, lengths, lengths < episode_length)
+    # (B, T) views of the tick-major records (Fortran-ordered; indexing them copies as usual)
+    return EpisodeBatch(ret, rewards.T, selections.T, sampled.T, lengths, lengths < episode_length)
 
 
 class OfflineRunner:
@@ -140,6 +163,7 @@ class OfflineRunner:
         self.selection_streams = [BlockStream(seed, SELECTION, self.episode_length, t) for t in range(n_trials)]
         self.episodes_done = np.zeros(n_trials, dtype=np.int64)
         self.env_steps = 0
+        self.env_steps_per_trial = np.zeros(n_trials, dtype=np.int64)  # plant steps of each trial
 
     def iterate(self, learners):
         """Run one iteration of every learner; returns the list of their update records."""
@@ -165,6 +189,8 @@ class OfflineRunner:
                             self.dwell_ticks, np.concatenate(eps))
             self.env_steps += batch.steps
             owner = np.concatenate(owner)
+            self.env_steps_per_trial += np.bincount(owner, weights=batch.lengths,
+                                                    minlength=len(self.plant_streams)).astype(np.int64)
         records = []
         for t, lr in enumerate(learners):
             if not plans[t]:

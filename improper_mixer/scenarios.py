@@ -170,7 +170,8 @@ def build_controller(name: str, params: dict):
     if kind == 'linear_feedback':
         from sim_nodes.cartpole import LinearFeedback, cartpole_gain
         gain = cartpole_gain(params.get('gain_mode', 'lqr'), gain=params.get('gain'),
-                             delta_seed=params.get('delta_seed'), delta_scale=params.get('delta_scale'))
+                             delta_seed=params.get('delta_seed'), delta_scale=params.get('delta_scale'),
+                             delta=params.get('delta', 'symmetric'))
         return LinearFeedback(name, gain)
     if kind == 'queue':
         from sim_nodes import path_graph, queues

@@ -1,0 +1,624 @@
+"""Write MCAP bags in the rosbag2 (version 9) directory layout.
+
+A bag is a directory ``<dir>/`` holding ``metadata.yaml`` and ``<name>_0.mcap`` where ``name`` is
+the directory's basename, as ``ros2 bag record -s mcap`` writes it:
+
+* MCAP profile ``ros2``; one schema per type with encoding ``ros2msg`` whose text is the type's
+  ``.msg`` file followed by every nested dependency, each after a line of 80 ``=`` and
+  ``MSG: pkg/msg/Type`` (what rosbag2_storage_mcap writes); message encoding ``cdr`` (the bytes
+  of ``rclpy.serialization.serialize_message``).
+* each channel carries the metadata ``offered_qos_profiles`` (a YAML list) and
+  ``topic_type_hash``; ``metadata.yaml`` holds the *same* QoS list, because rosbags matches the
+  two and silently yields no message when they differ.
+* the run's parameters go into an MCAP metadata record named ``improper_mixer.run`` and into
+  ``custom_data`` of ``metadata.yaml``; on close a ``rosbag2`` metadata record carries the final
+  ``serialized_metadata`` as rosbag2 writes it.
+
+Crash safety: ``metadata.yaml`` is written when the bag is opened (zero counts), rewritten
+atomically (temporary file, fsync, rename) at every :meth:`BagWriter.sync` (at most every
+``sync_interval`` seconds while writing) and on :meth:`BagWriter.close`. A sync finishes the
+chunk in progress, so what ``metadata.yaml`` counts is always on disk. A killed writer leaves an
+MCAP file without summary and footer, which rosbags refuses to open; :func:`reindex` reads
+every complete chunk of it, rewrites a finished file and rebuilds ``metadata.yaml``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import sys
+import threading
+import time
+from typing import Any, Dict, List, Mapping, Optional, Tuple
+
+import yaml
+from mcap.records import Channel, Header, Message, Metadata, Schema
+from mcap.writer import CompressionType, Writer
+
+from .reader import (METADATA_FILE, ROSBAG2_METADATA, RUN_METADATA, RecordScanner, is_finished,
+                     resolve_bag)
+
+__all__ = [
+    'BagWriter', 'reindex', 'message_definition', 'qos_to_dicts', 'metadata_document',
+    'DEFAULT_CHUNK_SIZE', 'RUN_METADATA', 'COMPRESSIONS',
+]
+
+DEFAULT_CHUNK_SIZE = 1024 * 1024
+ROS_DISTRO = 'jazzy'
+COMPRESSIONS = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
+                'none': CompressionType.NONE}
+_PRIMITIVES = frozenset({
+    'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16', 'uint16', 'int32',
+    'uint32', 'int64', 'uint64', 'string', 'wstring'})
+_SEPARATOR = '=' * 80
+
+
+# --------------------------------------------------------------------------- message definitions
+def _normalize_type(name: str) -> Tuple[str, str]:
+    parts = str(name).strip().split('/')
+    if len(parts) == 2:
+        parts = [parts[0], 'msg', parts[1]]
+    if len(parts) != 3 or parts[1] != 'msg' or not all(parts):
+        raise ValueError(f"message type must look like 'pkg/msg/Type', got {name!r}")
+    return parts[0], parts[2]
+
+
+def _msg_file(pkg: str, typ: str) -> pathlib.Path:
+    candidates = []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        candidates.append(pathlib.Path(get_package_share_directory(pkg)))
+    except Exception:  # noqa: BLE001 - package not in the ament index: try the prefixes below
+        pass
+    prefixes = [p for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
+    prefixes += [os.environ.get('VIRTUAL_ENV', ''), sys.prefix]
+    candidates += [pathlib.Path(p) / 'share' / pkg for p in prefixes if p]
+    for share in candidates:
+        path = share / 'msg' / f'{typ}.msg'
+        if path.is_file():
+            return path
+    raise ValueError(f'no definition for message type {pkg}/msg/{typ}: {typ}.msg not found under '
+                     f'share/{pkg}/msg of the ament prefixes (is the package installed?)')
+
+
+def _dependencies(text: str, pkg: str) -> List[str]:
+    """Non-primitive field types of a ``.msg`` text, as sorted ``pkg/msg/Type`` names."""
+    deps = set()
+    for line in text.splitlines():
+        line = line.split('#', 1)[0].strip()
+        if not line:
+            continue
+        field_type = line.split()[0]
+        field_type = field_type.split('[', 1)[0].split('<=', 1)[0]
+        if field_type in _PRIMITIVES:  # also every constant: constants are primitive
+            continue
+        dep_pkg, _, dep_type = field_type.rpartition('/')
+        dep_pkg = dep_pkg.split('/', 1)[0] if dep_pkg else pkg
+        deps.add(f'{dep_pkg}/msg/{dep_type}')
+    return sorted(deps)
+
+
+def message_definition(type_name: str) -> str:
+    """Full ``ros2msg`` schema text of a message type, with all nested dependencies.
+
+    Parameters
+    ----------
+    type_name : str
+        ``pkg/msg/Type`` (or ``pkg/Type``).
+
+    Returns
+    -------
+    str
+        The type's ``.msg`` text, then for each dependency (depth first, each once) a line of 80
+        ``=``, a line ``MSG: pkg/msg/Dep`` and the dependency's ``.msg`` text.
+
+    Raises
+    ------
+    ValueError
+        If the name is malformed or a ``.msg`` file cannot be found.
+    """
+    pkg, typ = _normalize_type(type_name)
+    seen = {f'{pkg}/msg/{typ}'}
+
+    def expand(dep_pkg: str, dep_type: str, depth: int) -> str:
+        if depth > 50:
+            raise ValueError(f'message definition of {type_name} nests too deeply')
+        text = _msg_file(dep_pkg, dep_type).read_text()
+        out = text
+        for dep in _dependencies(text, dep_pkg):
+            if dep not in seen:
+                seen.add(dep)
+                sub_pkg, _, sub_type = dep.split('/')
+                out += f'\n{_SEPARATOR}\nMSG: {dep}\n' + expand(sub_pkg, sub_type, depth + 1)
+        return out
+
+    return expand(pkg, typ, 0)
+
+
+# --------------------------------------------------------------------------------------- QoS
+def _duration_dict(duration) -> Dict[str, int]:
+    ns = int(getattr(duration, 'nanoseconds', duration))
+    return {'sec': ns // 1_000_000_000, 'nsec': ns % 1_000_000_000}
+
+
+def _policy(value) -> str:
+    return value.name.lower() if hasattr(value, 'name') else str(value).lower()
+
+
+def qos_to_dicts(qos) -> List[Dict[str, Any]]:
+    """rosbag2 (version 9) ``offered_qos_profiles`` entries for one or several QoS profiles.
+
+    Parameters
+    ----------
+    qos : rclpy.qos.QoSProfile, dict, list of those, or None
+        Dicts are taken as already in the rosbag2 form; ``None`` gives ``[]``.
+
+    Returns
+    -------
+    list of dict
+        ``history, depth, reliability, durability, deadline, lifespan, liveliness,
+        liveliness_lease_duration, avoid_ros_namespace_conventions`` with policy names in lower
+        case (``keep_last``, ``reliable``, ``transient_local``, ...) and durations as
+        ``{sec, nsec}``.
+    """
+    if qos is None:
+        return []
+    if isinstance(qos, (list, tuple)):
+        return [d for q in qos for d in qos_to_dicts(q)]
+    if isinstance(qos, Mapping):
+        return [dict(qos)]
+    return [{
+        'history': _policy(qos.history),
+        'depth': int(qos.depth),
+        'reliability': _policy(qos.reliability),
+        'durability': _policy(qos.durability),
+        'deadline': _duration_dict(qos.deadline),
+        'lifespan': _duration_dict(qos.lifespan),
+        'liveliness': _policy(qos.liveliness),
+        'liveliness_lease_duration': _duration_dict(qos.liveliness_lease_duration),
+        'avoid_ros_namespace_conventions': bool(qos.avoid_ros_namespace_conventions),
+    }]
+
+
+def _dump_qos(dicts: List[Dict[str, Any]]) -> str:
+    return yaml.safe_dump(dicts, sort_keys=False, default_flow_style=False) if dicts else '[]'
+
+
+def _string_map(data: Optional[Mapping[str, Any]]) -> Dict[str, str]:
+    out = {}
+    for key, value in (data or {}).items():
+        out[str(key)] = value if isinstance(value, str) else json.dumps(value, sort_keys=True)
+    return out
+
+
+# ------------------------------------------------------------------------------ metadata.yaml
+def metadata_document(files: List[Tuple[str, int, int, int]], topics: List[Dict[str, Any]],
+                      custom_data: Optional[Dict[str, str]] = None,
+                      ros_distro: str = ROS_DISTRO) -> Dict[str, Any]:
+    """The ``rosbag2_bagfile_information`` mapping (metadata version 9).
+
+    Parameters
+    ----------
+    files : list of (relative_path, start_ns, end_ns, message_count)
+    topics : list of dict
+        ``name, type, offered_qos_profiles (list of dict), type_description_hash, message_count``.
+    custom_data : dict of str, optional
+    ros_distro : str
+
+    Returns
+    -------
+    dict
+        Ready for ``yaml.safe_dump({'rosbag2_bagfile_information': ...})``.
+    """
+    counted = [f for f in files if f[3]]
+    start = min((f[1] for f in counted), default=0)
+    end = max((f[2] for f in counted), default=0)
+    return {
+        'version': 9,
+        'storage_identifier': 'mcap',
+        'duration': {'nanoseconds': end - start},
+        'starting_time': {'nanoseconds_since_epoch': start},
+        'message_count': sum(f[3] for f in files),
+        'topics_with_message_count': [{
+            'topic_metadata': {
+                'name': t['name'],
+                'type': t['type'],
+                'serialization_format': 'cdr',
+                'offered_qos_profiles': list(t['offered_qos_profiles']),
+                'type_description_hash': t.get('type_description_hash', ''),
+            },
+            'message_count': int(t['message_count']),
+        } for t in topics],
+        'compression_format': '',
+        'compression_mode': '',
+        'relative_file_paths': [f[0] for f in files],
+        'files': [{
+            'path': f[0],
+            'starting_time': {'nanoseconds_since_epoch': f[1] if f[3] else 0},
+            'duration': {'nanoseconds': (f[2] - f[1]) if f[3] else 0},
+            'message_count': f[3],
+        } for f in files],
+        'custom_data': dict(custom_data or {}),
+        'ros_distro': ros_distro,
+    }
+
+
+def _atomic_write(path: pathlib.Path, text: str) -> None:
+    tmp = path.with_name(path.name + '.tmp')
+    with open(tmp, 'w') as stream:
+        stream.write(text)
+        stream.flush()
+        os.fsync(stream.fileno())
+    os.replace(tmp, path)
+    try:
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:  # directories cannot be fsynced everywhere
+        pass
+
+
+def _write_metadata_yaml(directory: pathlib.Path, document: Dict[str, Any]) -> None:
+    text = yaml.safe_dump({'rosbag2_bagfile_information': document}, sort_keys=False,
+                          default_flow_style=False)
+    _atomic_write(directory / METADATA_FILE, text)
+
+
+# ----------------------------------------------------------------------------------- writer
+class _Sink:
+    """Unbuffered file the MCAP writer writes to; remembers that bytes reached the OS."""
+
+    def __init__(self, path: pathlib.Path):
+        self._file = open(path, 'xb', buffering=0)
+        self._position = 0
+        self.wrote = False
+
+    def write(self, data) -> int:
+        view = memoryview(data)
+        while view:
+            written = self._file.write(view)
+            view = view[written:]
+        self._position += len(data)
+        self.wrote = True
+        return len(data)
+
+    def tell(self) -> int:
+        return self._position
+
+    def flush(self) -> None:
+        pass
+
+    def fileno(self) -> int:
+        return self._file.fileno()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _compression(name: str) -> CompressionType:
+    key = str(name).lower()
+    if key not in COMPRESSIONS:
+        raise ValueError(f'compression must be one of {sorted(COMPRESSIONS)}, got {name!r}')
+    return COMPRESSIONS[key]
+
+
+class BagWriter:
+    """Write one bag directory (rosbag2 layout, MCAP storage).
+
+    Parameters
+    ----------
+    directory : str or path
+        Bag directory; created if missing, must not already hold a bag.
+    chunk_size : int
+        Uncompressed bytes per MCAP chunk (a chunk is the unit that survives a crash).
+    compression : {'zstd', 'lz4', 'none'}
+        Chunk compression (both codecs are installed with mcap; rosbags reads all three).
+    metadata : dict, optional
+        Run parameters: stored as the MCAP metadata record ``improper_mixer.run`` and as
+        ``custom_data`` in ``metadata.yaml``. Non-string values are JSON-encoded.
+    sync_interval : float
+        While writing, at most this many seconds pass between two :meth:`sync` calls
+        (``inf`` disables the automatic sync).
+
+    Examples
+    --------
+    >>> with BagWriter('bags/run1', metadata={'seed': 3}) as bag:          # doctest: +SKIP
+    ...     bag.add_topic('/x', 'std_msgs/msg/String', QoSProfile(depth=10))
+    ...     bag.write('/x', serialize_message(String(data='hi')), time.time_ns())
+    """
+
+    def __init__(self, directory, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                 compression: str = 'zstd', metadata: Optional[Mapping[str, Any]] = None,
+                 sync_interval: float = 1.0):
+        self.directory = pathlib.Path(directory)
+        if int(chunk_size) <= 0:
+            raise ValueError(f'chunk_size must be positive, got {chunk_size!r}')
+        compression_type = _compression(compression)
+        if self.directory.exists() and not self.directory.is_dir():
+            raise NotADirectoryError(f'bag path {self.directory} exists and is not a directory')
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.relative_path = f'{self.directory.resolve().name}_0.mcap'
+        self.mcap_path = self.directory / self.relative_path
+        for existing in (self.mcap_path, self.directory / METADATA_FILE):
+            if existing.exists():
+                raise FileExistsError(f'{existing} already exists: choose a new bag directory')
+        self.custom_data = _string_map(metadata)
+        self.sync_interval = float(sync_interval)
+        self._lock = threading.RLock()
+        self._sink = _Sink(self.mcap_path)
+        self._writer = Writer(self._sink, chunk_size=int(chunk_size),
+                              compression=compression_type)
+        self._writer.start(profile='ros2', library='improper_mixer; mcap-python')
+        if self.custom_data:
+            self._writer.add_metadata(RUN_METADATA, self.custom_data)
+        self._schemas: Dict[str, int] = {}
+        self._topics: Dict[str, Dict[str, Any]] = {}
+        self._channels: Dict[str, int] = {}
+        self.message_count = 0
+        self.durable_message_count = 0
+        self._start = None
+        self._end = None
+        self._closed = False
+        self._last_sync = time.monotonic()
+        self._write_metadata()
+
+    # ---------------------------------------------------------------- topics and messages
+    def add_topic(self, name: str, type_name: str, qos_profile=None, *,
+                  type_hash: str = '', definition: Optional[str] = None) -> None:
+        """Declare a topic (an MCAP channel) before writing to it.
+
+        Parameters
+        ----------
+        name : str
+            Absolute topic name (``/ns/mixer/probabilities``).
+        type_name : str
+            ``pkg/msg/Type``; its ``.msg`` files must be installed unless ``definition`` is given.
+        qos_profile : rclpy.qos.QoSProfile or list of them (or rosbag2 dicts), optional
+            The offered QoS, stored identically in the channel and in ``metadata.yaml``.
+        type_hash : str
+            ``RIHS01_...`` type hash, when known (readers verify it against the definition).
+        definition : str, optional
+            Schema text to use instead of reading the ``.msg`` files.
+
+        Raises
+        ------
+        ValueError
+            Relative name, malformed/unknown type, or the topic exists with another type.
+        """
+        if not isinstance(name, str) or not name.startswith('/'):
+            raise ValueError(f'topic names in a bag are absolute, got {name!r}')
+        pkg, typ = _normalize_type(type_name)
+        type_name = f'{pkg}/msg/{typ}'
+        with self._lock:
+            self._check_open()
+            if name in self._topics:
+                if self._topics[name]['type'] != type_name:
+                    raise ValueError(f"topic {name} already recorded with type "
+                                     f"{self._topics[name]['type']}, not {type_name}")
+                return
+            if type_name not in self._schemas:
+                text = definition if definition is not None else message_definition(type_name)
+                self._schemas[type_name] = self._writer.register_schema(
+                    type_name, 'ros2msg', text.encode())
+            qos = qos_to_dicts(qos_profile)
+            self._channels[name] = self._writer.register_channel(
+                name, 'cdr', self._schemas[type_name],
+                {'offered_qos_profiles': _dump_qos(qos), 'topic_type_hash': str(type_hash or '')})
+            self._topics[name] = {'name': name, 'type': type_name, 'offered_qos_profiles': qos,
+                                  'type_description_hash': str(type_hash or ''),
+                                  'message_count': 0}
+
+    def write(self, topic: str, data, log_time_ns: int, publish_time_ns: Optional[int] = None,
+              sequence: int = 0) -> None:
+        """Append one serialized message.
+
+        Parameters
+        ----------
+        topic : str
+            A topic declared with :meth:`add_topic`.
+        data : bytes
+            CDR bytes (``serialize_message`` or a raw subscription's payload).
+        log_time_ns : int
+            Receive time in nanoseconds (the bag's time axis).
+        publish_time_ns : int, optional
+            Send time; defaults to ``log_time_ns``.
+        sequence : int
+            Publisher sequence number (stored modulo 2**32).
+        """
+        with self._lock:
+            self._check_open()
+            channel = self._channels.get(topic)
+            if channel is None:
+                raise ValueError(f'unknown topic {topic!r}: call add_topic first '
+                                 f'(known: {sorted(self._channels)})')
+            log_time = int(log_time_ns)
+            if log_time < 0:
+                raise ValueError(f'log_time_ns must be >= 0, got {log_time_ns!r}')
+            publish = log_time if publish_time_ns is None else int(publish_time_ns)
+            self._writer.add_message(channel, log_time, bytes(data), publish,
+                                     int(sequence) & 0xFFFFFFFF)
+            self._topics[topic]['message_count'] += 1
+            self.message_count += 1
+            self._start = log_time if self._start is None else min(self._start, log_time)
+            self._end = log_time if self._end is None else max(self._end, log_time)
+            if self._sink.wrote:  # a chunk was finished: everything so far is in the file
+                self._sink.wrote = False
+                self.durable_message_count = self.message_count
+            if time.monotonic() - self._last_sync >= self.sync_interval:
+                self.sync()
+
+    # ------------------------------------------------------------------------- durability
+    def sync(self) -> None:
+        """Finish the chunk in progress, fsync the MCAP file and rewrite ``metadata.yaml``."""
+        with self._lock:
+            self._check_open()
+            self._writer.flush()
+            os.fsync(self._sink.fileno())
+            self._sink.wrote = False
+            self.durable_message_count = self.message_count
+            self._write_metadata()
+            self._last_sync = time.monotonic()
+
+    def maybe_sync(self) -> None:
+        """:meth:`sync` when ``sync_interval`` has passed and there is unsynced data."""
+        with self._lock:
+            if (not self._closed and self.durable_message_count != self.message_count
+                    and time.monotonic() - self._last_sync >= self.sync_interval):
+                self.sync()
+
+    def _document(self) -> Dict[str, Any]:
+        files = [(self.relative_path, self._start or 0, self._end or 0, self.message_count)]
+        return metadata_document(files, list(self._topics.values()), self.custom_data)
+
+    def _write_metadata(self) -> None:
+        _write_metadata_yaml(self.directory, self._document())
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ValueError(f'bag {self.directory} is closed')
+
+    @property
+    def topics(self) -> Dict[str, Dict[str, Any]]:
+        """Declared topics: name -> ``{name, type, offered_qos_profiles, message_count, ...}``."""
+        return {k: dict(v) for k, v in self._topics.items()}
+
+    def close(self) -> None:
+        """Finish the MCAP file (``rosbag2`` record, summary, indexes) and write metadata.yaml."""
+        with self._lock:
+            if self._closed:
+                return
+            document = self._document()
+            self._writer.add_metadata(ROSBAG2_METADATA, {
+                'serialized_metadata': yaml.safe_dump(document, sort_keys=False)})
+            self._writer.finish()
+            os.fsync(self._sink.fileno())
+            self._sink.close()
+            self._closed = True
+            self.durable_message_count = self.message_count
+            _write_metadata_yaml(self.directory, document)
+
+    def __enter__(self) -> 'BagWriter':
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ----------------------------------------------------------------------------- recovery
+def reindex(directory, *, compression: str = 'zstd', chunk_size: int = DEFAULT_CHUNK_SIZE,
+            keep_original: bool = False) -> Dict[str, Any]:
+    """Rebuild ``metadata.yaml`` of a bag from its MCAP file(s) alone.
+
+    A finished file is only read. An unfinished one (writer killed: no summary, no footer, so
+    rosbags refuses it) is read up to its last complete record and rewritten as a finished file
+    with the same schemas, channels (with their QoS metadata), metadata records and messages;
+    the rewrite replaces it atomically.
+
+    Parameters
+    ----------
+    directory : str or path
+        Bag directory (or one of its ``.mcap`` files).
+    compression, chunk_size
+        Used for a rewritten file.
+    keep_original : bool
+        Keep an unfinished file as ``<file>.unfinished`` next to its rewrite.
+
+    Returns
+    -------
+    dict
+        The new ``rosbag2_bagfile_information``.
+
+    Raises
+    ------
+    FileNotFoundError
+        No such directory, or no ``.mcap`` in it.
+    ValueError
+        A file that is not MCAP or a corrupt (not merely truncated) record.
+    """
+    directory = pathlib.Path(directory)
+    if directory.is_file() and directory.suffix == '.mcap':
+        directory = directory.parent
+    if not directory.is_dir():
+        raise FileNotFoundError(f'bag directory {directory} does not exist')
+    _, paths = resolve_bag(directory)
+    compression_type = _compression(compression)
+    topics: Dict[str, Dict[str, Any]] = {}
+    files = []
+    custom: Dict[str, str] = {}
+    distro = ROS_DISTRO
+    for path in paths:
+        out = sink = None
+        out_path = path.with_name(path.name + '.reindex')
+        if not is_finished(path):
+            if out_path.exists():
+                out_path.unlink()
+            sink = _Sink(out_path)
+            out = Writer(sink, chunk_size=int(chunk_size), compression=compression_type)
+        schemas: Dict[int, Schema] = {}
+        channels: Dict[int, Channel] = {}
+        new_ids: Dict[Tuple[str, int], int] = {}
+        count, start, end = 0, None, None
+        for record in RecordScanner(path):
+            if isinstance(record, Header):
+                if out is not None:
+                    out.start(profile=record.profile or 'ros2', library=record.library)
+            elif isinstance(record, Schema):
+                schemas[record.id] = record
+                if out is not None and ('s', record.id) not in new_ids:
+                    new_ids['s', record.id] = out.register_schema(
+                        record.name, record.encoding, record.data)
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+                schema = schemas.get(record.schema_id)
+                qos = yaml.safe_load(record.metadata.get('offered_qos_profiles', '') or '[]')
+                topics.setdefault(record.topic, {
+                    'name': record.topic, 'type': schema.name if schema else '',
+                    'offered_qos_profiles': qos or [],
+                    'type_description_hash': record.metadata.get('topic_type_hash', ''),
+                    'message_count': 0})
+                if out is not None and ('c', record.id) not in new_ids:
+                    new_ids['c', record.id] = out.register_channel(
+                        record.topic, record.message_encoding,
+                        new_ids.get(('s', record.schema_id), 0), dict(record.metadata))
+            elif isinstance(record, Message):
+                channel = channels.get(record.channel_id)
+                if channel is None:
+                    continue
+                topics[channel.topic]['message_count'] += 1
+                count += 1
+                start = record.log_time if start is None else min(start, record.log_time)
+                end = record.log_time if end is None else max(end, record.log_time)
+                if out is not None:
+                    out.add_message(new_ids['c', record.channel_id], record.log_time,
+                                    record.data, record.publish_time, record.sequence)
+            elif isinstance(record, Metadata):
+                if record.name == ROSBAG2_METADATA:
+                    try:
+                        distro = yaml.safe_load(
+                            record.metadata['serialized_metadata'])['ros_distro'] or distro
+                    except Exception:  # noqa: BLE001 - optional information
+                        pass
+                    continue  # rewritten below with the recovered counts
+                if record.name == RUN_METADATA:
+                    custom.update(record.metadata)
+                if out is not None:
+                    out.add_metadata(record.name, dict(record.metadata))
+        files.append((path.name, start or 0, end or 0, count))
+        if out is not None:
+            document = metadata_document([files[-1]], list(topics.values()), custom, distro)
+            out.add_metadata(ROSBAG2_METADATA, {
+                'serialized_metadata': yaml.safe_dump(document, sort_keys=False)})
+            out.finish()
+            os.fsync(sink.fileno())
+            sink.close()
+            if keep_original:
+                os.replace(path, path.with_name(path.name + '.unfinished'))
+            os.replace(out_path, path)
+    document = metadata_document(files, list(topics.values()), custom, distro)
+    stale = directory / (METADATA_FILE + '.tmp')
+    if stale.exists():
+        stale.unlink()
+    _write_metadata_yaml(directory, document)
+    return document

@@ -1,0 +1,580 @@
+"""The mixer node: samples one base controller per tick and forwards its command to the plant.
+
+``ros2 run improper_mixer mixer --ros-args --params-file config/queues-lqf.yaml``
+
+Each tick the mixer draws controller m ~ softmax(theta) (or the perturbed theta the learner asked
+for), forwards controller m's command *for this tick* to ``output_topic`` and accumulates the
+episode's discounted return from ``reward_topic``; at the end of an episode it tells the learner
+and calls the plant's reset service. The learning is the same :mod:`improper_mixer.learners`
+object the offline runs drive, and the per-tick logic is :class:`~improper_mixer.mixer_core.EpisodePlayer`,
+so a lockstep run through the graph reproduces the offline run number for number.
+
+Modes
+    ``lockstep``: the plant steps once per forwarded command; commands are matched to the tick by
+    ``header.stamp`` (equal to the stamp of the state they answer), never a stale one.
+    ``realtime``: a timer at ``rate`` Hz on the node clock forwards the selected controller's
+    latest command if it is younger than the controller's timeout (any message type, stamped
+    or not).
+
+Faults (fail safe, say what happened, lose no learning)
+    A controller whose command for the tick does not come within its ``timeout`` (or is NaN/inf
+    or beyond ``command_limit``) is masked; the tick's controller is drawn among the live ones with
+    renormalised weights, and the learner is told which were available (the score estimator uses
+    the renormalised probabilities). With none live the mixer sends the safe command (a default
+    constructed message of ``command_type``: zero force, or an empty service vector). A
+    ``lock_topic`` (std_msgs/Bool) true, or silent for longer than ``lock_timeout`` when that is
+    > 0, forces the safe command and pauses learning; the interrupted episode is replayed on
+    unlock. The learner state is checkpointed atomically after every update (``resume``).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.task import Future
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Float64MultiArray, MultiArrayDimension
+from std_srvs.srv import Trigger
+
+from .mixer_core import EpisodePlayer, MixerConfig, command_is_valid
+from .ros_types import message_class
+from .ros_util import LATCHED_QOS, STREAM_QOS, fail, set_stamp, spin, stamp_ns
+from .scenarios import MIXER_DEFAULTS, learner_from_params
+
+EXTRA_DEFAULTS = {'command_limit': 0.0, 'lock_topic': '', 'lock_timeout': 0.0, 'plant_timeout': 5.0,
+                  'executor': 'events'}
+
+
+def atomic_write_json(path: str, data) -> None:
+    """Write JSON so that a crash at any moment leaves either the old or the new file."""
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix='.tmp-', suffix='.json')
+    try:
+        with os.fdopen(fd, 'w') as f:
+            json.dump(data, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        dfd = os.open(directory, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+class MixerNode(Node):
+    """See the module docstring; parameters are :data:`improper_mixer.scenarios.MIXER_DEFAULTS`."""
+
+    def __init__(self, **kwargs):
+        super().__init__('mixer', **kwargs)
+        self.cfg = MixerConfig.from_params(self._declare_parameters())
+        cfg = self.cfg
+        self.names = cfg.controllers
+        self.m = len(self.names)
+        self.command_cls = message_class(cfg.command_type)
+        self.stamped = hasattr(self.command_cls(), 'header')
+        if cfg.mode == 'lockstep' and not self.stamped:
+            raise ValueError(f"parameter 'mode' is lockstep but command_type {cfg.command_type} has no "
+                             "header to match ticks by stamp; use mode: realtime")
+        state_cls = message_class(cfg.state_type)
+        self.learner = learner_from_params(self.m, cfg.learner_params())
+        self.player = EpisodePlayer(self.m, cfg.episode_length, cfg.gamma, cfg.seed, cfg.dwell_ticks)
+        self.steady = Clock(clock_type=ClockType.STEADY_TIME)
+
+        # bookkeeping for results, diagnostics and checkpoints
+        self.ticks = 0
+        self.episodes = 0
+        self.theta_history = [self.learner.theta.tolist()]
+        self.probability_history = [self.learner.probabilities.tolist()]
+        self.mean_returns = []
+        self.selection_counts = np.zeros(self.m, dtype=np.int64)
+        self.rejected = np.zeros(self.m, dtype=np.int64)
+        self.missed = np.zeros(self.m, dtype=np.int64)
+        self.received = np.zeros(self.m, dtype=np.int64)
+        self.last_rx = [None] * self.m      # steady ns of the last valid command
+        self.last_rx_node = [None] * self.m  # node-clock ns (realtime freshness)
+        self.latest = [None] * self.m       # (stamp_ns, msg or None if rejected)
+        self.dead = np.zeros(self.m, dtype=bool)
+        self.safe_commands = 0
+        self.exit_code = 0
+        self.done = Future()
+        if cfg.resume:
+            self._load_checkpoint()
+
+        # publishers
+        self.pub_cmd = self.create_publisher(self.command_cls, cfg.output_topic, STREAM_QOS)
+        self.pub_selected = self.create_publisher(JointState, '~/selected', STREAM_QOS)
+        self.pub_probs = self.create_publisher(Float64MultiArray, '~/probabilities', LATCHED_QOS)
+        self.pub_progress = self.create_publisher(JointState, '~/progress', LATCHED_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._selected_msgs = []
+        for i, n in enumerate(self.names):
+            msg = JointState()
+            msg.name = [n]
+            msg.position = [float(i)]
+            self._selected_msgs.append(msg)
+
+        # subscriptions
+        self.create_subscription(state_cls, cfg.state_topic, self._on_state, STREAM_QOS)
+        self.create_subscription(JointState, cfg.reward_topic, self._on_reward, STREAM_QOS)
+        for i, inp in enumerate(cfg.inputs):
+            self.create_subscription(self.command_cls, inp.topic, lambda msg, i=i: self._on_command(i, msg), STREAM_QOS)
+        self.locked = False
+        self.last_lock_rx = None
+        if cfg.lock_topic:
+            self.create_subscription(Bool, cfg.lock_topic, self._on_lock, 10)
+        self.reset_client = self.create_client(Trigger, cfg.reset_service) if cfg.reset_service else None
+
+        # state machine: waiting -> resetting -> running -> ... -> finished
+        self.phase = 'waiting'
+        self.plan = None
+        self.start_stamp = -1
+        self.tick_stamp = -1
+        self.selected = -1
+        self.forwarded = False
+        self.awaiting_reward = False
+        self.pending_state = None
+        self.tick_t0 = 0
+        self.reset_attempts = 0
+        self.reset_future = None
+        self.reset_t0 = 0
+        self.last_plant_rx = None
+        self.reward_acc = 0.0
+        self.reward_term = False
+        self.create_timer(0.02, self._watchdog, clock=self.steady)
+        self.create_timer(1.0, self._publish_diagnostics, clock=self.steady)
+        if cfg.mode == 'realtime':
+            self.create_timer(1.0 / cfg.rate, self._realtime_tick)
+        self._publish_probabilities()
+        self.get_logger().info(
+            f'mixing {self.m} controllers {self.names} in {cfg.mode} mode with the {cfg.estimator} '
+            f'estimator (episode_length={cfg.episode_length}, gamma={cfg.gamma}, seed={cfg.seed}, '
+            f'iterations={cfg.iterations or "unbounded"})')
+
+    # -- parameters ----------------------------------------------------------------------------
+    def _declare_parameters(self) -> dict:
+        values = {}
+        for key, default in {**MIXER_DEFAULTS, **EXTRA_DEFAULTS}.items():
+            if key == 'controllers':
+                self.declare_parameter(key, Parameter.Type.STRING_ARRAY)
+                try:
+                    values[key] = list(self.get_parameter(key).value or [])
+                except ParameterUninitializedException:
+                    values[key] = []
+                continue
+            try:
+                values[key] = self.declare_parameter(key, default).value
+            except InvalidParameterTypeException as exc:
+                raise ValueError(f'parameter {key!r} has the wrong type: {exc}') from None
+        for n in values['controllers']:
+            values[f'inputs.{n}.topic'] = self.declare_parameter(f'inputs.{n}.topic', f'{n}/command').value
+            values[f'inputs.{n}.timeout'] = self.declare_parameter(f'inputs.{n}.timeout', 0.5).value
+        self.executor_kind = values.pop('executor')
+        return values
+
+    # -- graph wiring checks ---------------------------------------------------------------------
+    def _graph_ready(self) -> bool:
+        """All inputs have a publisher of the configured type and the reset service is up."""
+        for inp in self.cfg.inputs:
+            topic = self.resolve_topic_name(inp.topic)
+            infos = self.get_publishers_info_by_topic(topic)
+            if not infos:
+                return False
+            for info in infos:
+                if info.topic_type != self.cfg.command_type:
+                    self._fatal(f"input {inp.name!r} topic {topic} carries {info.topic_type}, but "
+                                f"parameter 'command_type' is {self.cfg.command_type}")
+                    return False
+        if self.reset_client is not None and not self.reset_client.service_is_ready():
+            return False
+        return True
+
+    # -- episode flow ----------------------------------------------------------------------------
+    def _start_episode(self):
+        if self.plan is None:
+            self.plan = self.learner.ask()
+        self.player.begin(self.plan)
+        self.tick_stamp = -1
+        self.selected = -1
+        self.forwarded = False
+        self.awaiting_reward = False
+        self.pending_state = None
+        if self.reset_client is None:
+            self.phase = 'running'
+            return
+        self.phase = 'resetting'
+        self.reset_attempts = 0
+        self._call_reset()
+
+    def _call_reset(self):
+        self.reset_attempts += 1
+        self.reset_t0 = self.steady.now().nanoseconds
+        self.reset_future = self.reset_client.call_async(Trigger.Request())
+        self.reset_future.add_done_callback(self._on_reset)
+
+    def _on_reset(self, future):
+        if future is not self.reset_future or self.phase != 'resetting':
+            return
+        try:
+            resp = future.result()
+        except Exception as exc:  # noqa: BLE001 - report any transport failure
+            self.get_logger().warn(f'reset call failed: {exc}')
+            return self._retry_reset()
+        if not resp.success:
+            self.get_logger().warn(f'plant refused the reset: {resp.message!r}')
+            return self._retry_reset()
+        fields = dict(kv.split('=', 1) for kv in resp.message.split() if '=' in kv)
+        self.start_stamp = int(fields.get('stamp_ns', -1))
+        self.phase = 'running'
+        if self.pending_state is not None and self.pending_state >= self.start_stamp:
+            s, self.pending_state = self.pending_state, None
+            self._begin_tick(s)
+
+    def _retry_reset(self):
+        if self.reset_attempts > self.cfg.reset_retries:
+            self._fatal(f'the reset service {self.cfg.reset_service} failed {self.reset_attempts} times; stopping')
+            return
+        self._call_reset()
+
+    def _on_state(self, msg):
+        s = stamp_ns(msg.header.stamp) if hasattr(msg, 'header') else 0
+        self.last_plant_rx = self.steady.now().nanoseconds
+        if self.cfg.mode != 'lockstep':
+            return
+        if self.phase == 'resetting':
+            self.pending_state = s
+            return
+        if self.phase == 'locked':
+            self._send_safe(s)
+            return
+        if self.phase != 'running' or s < self.start_stamp or s <= self.tick_stamp:
+            return
+        if self.awaiting_reward:  # the next state overtook this tick's reward: wait for it
+            self.pending_state = s
+            return
+        self._begin_tick(s)
+
+    def _begin_tick(self, s):
+        self.tick_stamp = s
+        self.forwarded = False
+        self.tick_t0 = self.steady.now().nanoseconds
+        self.selected = self.player.select(~self.dead)
+        self._after_selection()
+
+    def _after_selection(self):
+        if self.selected < 0:
+            self._send_safe(self.tick_stamp)
+            return
+        sel = self._selected_msgs[self.selected]
+        set_stamp(sel.header.stamp, self.tick_stamp)
+        self.pub_selected.publish(sel)
+        self._try_forward()
+
+    def _try_forward(self):
+        i = self.selected
+        if self.forwarded or i < 0:
+            return
+        latest = self.latest[i]
+        if latest is None or latest[0] != self.tick_stamp:
+            return
+        if latest[1] is None:  # rejected command for this tick: mask the controller and redraw
+            self._mask_and_redraw(i)
+            return
+        self.pub_cmd.publish(latest[1])
+        self.forwarded = True
+        self.awaiting_reward = True
+        self.selection_counts[i] += 1
+
+    def _mask_and_redraw(self, i):
+        avail = ~self.dead
+        avail[i] = False
+        for j in range(self.m):  # a controller whose command for this tick was rejected is out too
+            if self.latest[j] is not None and self.latest[j][0] == self.tick_stamp and self.latest[j][1] is None:
+                avail[j] = False
+        self.selected = self.player.reselect(avail)
+        self._after_selection()
+
+    def _send_safe(self, s):
+        msg = self.command_cls()
+        if self.stamped:
+            set_stamp(msg.header.stamp, s)
+        self.pub_cmd.publish(msg)
+        self.safe_commands += 1
+        if self.phase == 'running':
+            self.forwarded = True
+            self.awaiting_reward = True
+
+    def _on_command(self, i, msg):
+        s = stamp_ns(msg.header.stamp) if self.stamped else 0
+        ok, reason = command_is_valid(msg, self.cfg.command_limit)
+        if not ok:
+            self.rejected[i] += 1
+            self.get_logger().warn(f'rejected a command of {self.names[i]!r}: {reason}',
+                                   throttle_duration_sec=1.0)
+            self.latest[i] = (s, None)
+        else:
+            self.latest[i] = (s, msg)
+            self.received[i] += 1
+            self.last_rx[i] = self.steady.now().nanoseconds
+            self.last_rx_node[i] = self.get_clock().now().nanoseconds
+            if self.dead[i]:
+                self.get_logger().info(f'controller {self.names[i]!r} is back')
+            self.dead[i] = False
+        if self.phase == 'running' and i == self.selected and self.cfg.mode == 'lockstep':
+            self._try_forward()
+
+    def _on_reward(self, msg):
+        self.last_plant_rx = self.steady.now().nanoseconds
+        reward = float(msg.position[0])
+        terminated = len(msg.position) > 1 and msg.position[1] > 0.5
+        if self.cfg.mode == 'realtime':
+            if self.phase == 'running':
+                self.reward_acc += reward
+                self.reward_term = self.reward_term or terminated
+            return
+        if self.phase != 'running' or not self.awaiting_reward or stamp_ns(msg.header.stamp) != self.tick_stamp:
+            return
+        self.awaiting_reward = False
+        self.ticks += 1
+        if self.player.record(reward, terminated):
+            self._end_episode()
+        elif self.pending_state is not None:
+            s, self.pending_state = self.pending_state, None
+            self._begin_tick(s)
+
+    def _realtime_tick(self):
+        if self.phase != 'running':
+            if self.phase == 'locked':
+                self._send_safe(self.get_clock().now().nanoseconds)
+            return
+        if self.player.t > 0 or self.selected >= 0:
+            # account the rewards that arrived during the previous mixer tick
+            self.ticks += 1
+            done = self.player.record(self.reward_acc, self.reward_term)
+            self.reward_acc, self.reward_term = 0.0, False
+            if done:
+                self._end_episode()
+                return
+        now = self.get_clock().now().nanoseconds
+        avail = np.array([t is not None and (now - t) <= self.cfg.inputs[i].timeout * 1e9
+                          for i, t in enumerate(self.last_rx_node)])
+        self.selected = self.player.select(avail)
+        if self.selected < 0:
+            self._send_safe(now)
+            return
+        sel = self._selected_msgs[self.selected]
+        set_stamp(sel.header.stamp, now)
+        self.pub_selected.publish(sel)
+        self.pub_cmd.publish(self.latest[self.selected][1])
+        self.selection_counts[self.selected] += 1
+
+    def _end_episode(self):
+        self.episodes += 1
+        record = self.player.tell(self.learner)
+        self.plan = None
+        if record is not None:
+            self.theta_history.append(self.learner.theta.tolist())
+            self.probability_history.append(self.learner.probabilities.tolist())
+            self.mean_returns.append(record.mean_return)
+            self._publish_probabilities()
+            self._publish_progress(record)
+            if self.cfg.checkpoint_path:
+                self._save_checkpoint()
+            if self.cfg.iterations and self.learner.iteration >= self.cfg.iterations:
+                self._finish()
+                return
+        self._start_episode()
+
+    # -- safety: watchdog, lock ------------------------------------------------------------------
+    def _watchdog(self):
+        now = self.steady.now().nanoseconds
+        if self.phase == 'waiting':
+            self._graph_polls = getattr(self, '_graph_polls', 0) + 1
+            if self._graph_polls % 10 == 0 and self._graph_ready():  # every 0.2 s
+                self.get_logger().info('graph is up: starting to learn')
+                self._start_episode()
+            return
+        lock_silent = (self.cfg.lock_timeout > 0 and
+                       (self.last_lock_rx is None or now - self.last_lock_rx > self.cfg.lock_timeout * 1e9))
+        if (self.locked or lock_silent) and self.phase in ('running', 'resetting'):
+            self.get_logger().warn('locked: sending the safe command, learning paused')
+            self.phase = 'locked'
+            self._send_safe(self.tick_stamp if self.tick_stamp >= 0 else 0)
+            return
+        if self.phase == 'locked' and not (self.locked or lock_silent):
+            self.get_logger().info('unlocked: replaying the interrupted episode')
+            self._start_episode()
+            return
+        if self.phase == 'resetting' and now - self.reset_t0 > self.cfg.reset_timeout * 1e9:
+            self.get_logger().warn(f'reset did not answer within {self.cfg.reset_timeout} s')
+            self._retry_reset()
+            return
+        if self.phase != 'running' or self.cfg.mode != 'lockstep' or self.tick_stamp < 0:
+            return
+        if not self.forwarded and self.selected >= 0:
+            if now - self.tick_t0 > self.cfg.inputs[self.selected].timeout * 1e9:
+                i = self.selected
+                self.missed[i] += 1
+                if not self.dead[i]:
+                    self.get_logger().warn(f'controller {self.names[i]!r} sent no command for the tick '
+                                           f'within {self.cfg.inputs[i].timeout} s: masked until it is back')
+                self.dead[i] = True
+                self._mask_and_redraw(i)
+        elif self.awaiting_reward and self.last_plant_rx is not None and \
+                now - self.last_plant_rx > self.cfg.plant_timeout * 1e9:
+            self._fatal(f'the plant sent no reward for {self.cfg.plant_timeout} s after a command; '
+                        'stopping learning (nothing more is forwarded)')
+
+    def _on_lock(self, msg):
+        self.last_lock_rx = self.steady.now().nanoseconds
+        self.locked = bool(msg.data)
+
+    # -- outputs ---------------------------------------------------------------------------------
+    def _publish_probabilities(self):
+        msg = Float64MultiArray()
+        msg.layout.dim = [MultiArrayDimension(label=','.join(self.names), size=self.m, stride=self.m)]
+        msg.data = [float(x) for x in self.learner.probabilities]
+        self.pub_probs.publish(msg)
+
+    def _publish_progress(self, record):
+        msg = JointState()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.name = ['iteration', 'episode', 'mean_return', 'ticks']
+        msg.position = [float(record.iteration), float(self.episodes), float(record.mean_return), float(self.ticks)]
+        self.pub_progress.publish(msg)
+        self.get_logger().info(
+            f'update {record.iteration}: probabilities '
+            f'{np.array2string(self.learner.probabilities, precision=3)} mean return {record.mean_return:.3f}')
+
+    def _publish_diagnostics(self):
+        now = self.steady.now().nanoseconds
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        for i, n in enumerate(self.names):
+            st = DiagnosticStatus(name=f'mixer: {n}', hardware_id=self.cfg.inputs[i].topic)
+            age = None if self.last_rx[i] is None else (now - self.last_rx[i]) * 1e-9
+            if self.last_rx[i] is None:
+                st.level, st.message = DiagnosticStatus.WARN, 'no command received yet'
+            elif self.dead[i]:
+                st.level, st.message = DiagnosticStatus.ERROR, 'masked: missed its tick deadline'
+            else:
+                st.level, st.message = DiagnosticStatus.OK, 'live'
+            st.values = [KeyValue(key='received', value=str(int(self.received[i]))),
+                         KeyValue(key='selected', value=str(int(self.selection_counts[i]))),
+                         KeyValue(key='rejected', value=str(int(self.rejected[i]))),
+                         KeyValue(key='missed_ticks', value=str(int(self.missed[i]))),
+                         KeyValue(key='seconds_since_last', value='never' if age is None else f'{age:.3f}'),
+                         KeyValue(key='probability', value=f'{self.learner.probabilities[i]:.4f}')]
+            arr.status.append(st)
+        st = DiagnosticStatus(name='mixer: learner', hardware_id=self.get_fully_qualified_name())
+        st.level = DiagnosticStatus.OK if self.phase in ('running', 'resetting', 'finished') else DiagnosticStatus.WARN
+        st.message = self.phase
+        st.values = [KeyValue(key='iteration', value=str(self.learner.iteration)),
+                     KeyValue(key='episodes', value=str(self.episodes)),
+                     KeyValue(key='ticks', value=str(self.ticks)),
+                     KeyValue(key='safe_commands', value=str(self.safe_commands)),
+                     KeyValue(key='theta', value=json.dumps([round(x, 6) for x in self.learner.theta.tolist()]))]
+        arr.status.append(st)
+        self.pub_diag.publish(arr)
+
+    # -- results and checkpoints -----------------------------------------------------------------
+    def result(self) -> dict:
+        return {
+            'controllers': self.names,
+            'theta_history': self.theta_history,
+            'probability_history': self.probability_history,
+            'final_probabilities': self.learner.probabilities.tolist(),
+            'mean_returns': self.mean_returns,
+            'iterations': self.learner.iteration,
+            'ticks': self.ticks,
+            'episodes': self.episodes,
+            'seed': self.cfg.seed,
+            'estimator': self.cfg.estimator,
+            'selection_counts': self.selection_counts.tolist(),
+            'rejected_commands': self.rejected.tolist(),
+            'missed_ticks': self.missed.tolist(),
+            'safe_commands': self.safe_commands,
+            'exit_code': self.exit_code,
+        }
+
+    def _save_checkpoint(self):
+        atomic_write_json(self.cfg.checkpoint_path, {
+            'learner': self.learner.state_dict(), 'episodes': self.episodes, 'ticks': self.ticks,
+            'theta_history': self.theta_history, 'probability_history': self.probability_history,
+            'mean_returns': self.mean_returns, 'controllers': self.names})
+
+    def _load_checkpoint(self):
+        path = self.cfg.checkpoint_path
+        if not os.path.exists(path):
+            self.get_logger().info(f'resume: no checkpoint at {path} yet, starting afresh')
+            return
+        try:
+            with open(path) as f:
+                ck = json.load(f)
+            if ck['controllers'] != self.names:
+                raise ValueError(f"checkpoint controllers {ck['controllers']} differ from {self.names}")
+            self.learner.load_state_dict(ck['learner'])
+        except (OSError, ValueError, KeyError) as exc:
+            raise ValueError(f'cannot resume from checkpoint {path}: {exc}') from None
+        self.episodes, self.ticks = ck['episodes'], ck['ticks']
+        self.theta_history, self.probability_history = ck['theta_history'], ck['probability_history']
+        self.mean_returns = ck['mean_returns']
+        self.get_logger().info(f'resumed from {path} at update {self.learner.iteration}')
+
+    def write_result(self):
+        if self.cfg.result_path:
+            atomic_write_json(self.cfg.result_path, self.result())
+
+    def _finish(self):
+        self.phase = 'finished'
+        self.write_result()
+        self.get_logger().info(f'finished {self.learner.iteration} updates: probabilities '
+                               f'{np.array2string(self.learner.probabilities, precision=4)}')
+        if not self.done.done():
+            self.done.set_result(True)
+
+    def _fatal(self, message):
+        self.get_logger().error(message)
+        self.exit_code = 3
+        self.phase = 'failed'
+        self.write_result()
+        if not self.done.done():
+            self.done.set_result(False)
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    try:
+        node = MixerNode()
+    except ValueError as exc:
+        fail('mixer', str(exc))
+    t0 = time.monotonic()
+    try:
+        spin([node], node.executor_kind, until=node.done)
+    finally:
+        if node.phase not in ('finished', 'failed'):
+            node.write_result()  # interrupted: keep what was learned
+        node.get_logger().info(f'mixer stopped after {time.monotonic() - t0:.1f} s, {node.ticks} ticks')
+        node.destroy_node()
+        rclpy.try_shutdown()
+    sys.exit(node.exit_code)
+
+
+if __name__ == '__main__':
+    main()

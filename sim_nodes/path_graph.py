@@ -1,0 +1,319 @@
+"""Path-graph interference network (paper Sec. 6.2, "Path Graph Networks", Table 2) as a batch plant.
+
+Network
+    N transmitter-receiver links on a line (the paper: N = 4); adjacent links interfere, so a
+    slot may serve any *independent set* of the path graph 1 - 2 - ... - N. For N = 4 these are
+    the paper's {}, {1}, {2}, {3}, {4}, {1,3}, {2,4}, {1,4}.
+
+Dynamics
+    Link j has i.i.d. Bernoulli(lambda_j) arrivals (the paper: 0.495 on every link) and
+    Q_j(t+1) = min(B, (Q_j(t) - D_j(t))^+ + A_j(t)) with B = buffer = 500, where the action D(t)
+    is the service (0/1) vector of an independent set. Service happens before the slot's
+    arrivals, as in :mod:`sim_nodes.queues`.
+
+State, reward, noise
+    State (Q_1..Q_N) as floats (B, N), start empty (``start_noise_dim = 0``); reward
+    ``-sum_j Q_j(t)`` of the state the step starts from; ``step_noise_dim = N`` uniforms per step
+    (A_j = u_j < lambda_j); never terminates.
+
+Order of the independent sets
+    :func:`independent_sets` lists them by size, then by span (last - first link), then
+    lexicographically; for N = 4 this is exactly the paper's listing. The controllers break ties
+    towards the *first* set in this order (numpy's argmax), which is what an implementation
+    scanning the paper's list would do. For Max Weight a tie between sets that serve the same
+    non-empty queues is harmless (serving an empty queue does nothing); a tie between e.g. {2}
+    and {1,3} at Q = (1, 2, 1, 0) goes to {2}.
+
+Controllers
+    :class:`MaxWeight` (argmax over sets of sum_{j in s} Q_j), :class:`MaxEgressRate` (argmax of the
+    number of non-empty queues in the set, ties broken by Max Weight, then by the order) and
+    :class:`FixedSet` (the paper's K_3..K_5 = {1,3}, {2,4}, {1,4}). :func:`mean_delays` gives
+    Table 2: the mean packet delay by Little's law.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from itertools import combinations
+
+import numpy as np
+
+from .queues import DEFAULT_BUFFER, _check_buffer, _check_name, _check_rates, _service, _states
+
+__all__ = ['PathGraph', 'MaxWeight', 'MaxEgressRate', 'FixedSet', 'independent_sets', 'set_matrix',
+           'is_independent', 'mean_delays', 'DelayRow', 'PAPER_SETS', 'PAPER_ARRIVAL_RATE',
+           'PAPER_TABLE2', 'TABLE2_HORIZON', 'path_graph_controllers', 'discounted_backlogs']
+
+PAPER_ARRIVAL_RATE = 0.495
+#: The paper's independent sets of the 4-link path graph, in its order (1-based links).
+PAPER_SETS = ((), (1,), (2,), (3,), (4,), (1, 3), (2, 4), (1, 4))
+#: Table 2: controller -> (mean delay, standard deviation) over 200 trials.
+PAPER_TABLE2 = {'max_weight': (22.11, 0.63), 'max_egress': (20.96, 0.65), 'set_13': (80.10, 0.92),
+                'set_24': (80.22, 0.90), 'set_14': (80.13, 0.91)}
+#: Episode length at which our fixed-set delays are closest to the paper's ~80 (see mean_delays).
+TABLE2_HORIZON = 320
+
+
+def _check_n(n_links):
+    if int(n_links) != n_links or n_links < 1:
+        raise ValueError(f'n_links must be a positive integer, got {n_links}')
+    return int(n_links)
+
+
+def independent_sets(n_links: int = 4):
+    """All independent sets of the path 1 - 2 - ... - N as tuples of 1-based links.
+
+    Ordered by size, then span (max - min), then lexicographically; for N = 4 this is the
+    paper's list ``PAPER_SETS``.
+    """
+    n = _check_n(n_links)
+    sets = [()]
+    for k in range(1, (n + 1) // 2 + 1):
+        sets += [c for c in combinations(range(1, n + 1), k) if all(b - a >= 2 for a, b in zip(c, c[1:]))]
+    return sorted(sets, key=lambda s: (len(s), (s[-1] - s[0]) if s else 0, s))
+
+
+def set_matrix(n_links: int = 4) -> np.ndarray:
+    """0/1 matrix (S, N): row k is the service vector of ``independent_sets(N)[k]``."""
+    sets = independent_sets(n_links)
+    m = np.zeros((len(sets), n_links))
+    for k, s in enumerate(sets):
+        m[k, [j - 1 for j in s]] = 1.0
+    return m
+
+
+def is_independent(service) -> np.ndarray:
+    """Rows (B, N) of 0/1 (or bool) service vectors that serve no two adjacent links."""
+    d = np.asarray(service) > 0.5
+    return ~np.any(d[:, 1:] & d[:, :-1], axis=1)
+
+
+class PathGraph:
+    """A batch of N-link path-graph networks with Bernoulli arrivals.
+
+    Parameters
+    ----------
+    n_links : int
+        N, the number of links (queues).
+    arrival_rates : float or sequence
+        One rate for every link, or N rates (default the paper's 0.495).
+    buffer : int
+        Queue capacity (default 500).
+    """
+
+    start_noise_dim = 0
+
+    def __init__(self, n_links: int = 4, arrival_rates=PAPER_ARRIVAL_RATE, buffer: int = DEFAULT_BUFFER):
+        self.n_links = _check_n(n_links)
+        r = np.atleast_1d(np.asarray(arrival_rates, dtype=np.float64)).reshape(-1)
+        if r.size == 1:
+            r = np.full(self.n_links, r[0])
+        self.arrival_rates = _check_rates(r, self.n_links)[0]
+        self.buffer = _check_buffer(buffer)
+        self.state_dim = self.action_dim = self.step_noise_dim = self.n_links
+        self.state_names = tuple(f'queue_{j}' for j in range(1, self.n_links + 1))
+        self.neutral_action = np.zeros(self.n_links)
+        self._q = np.zeros((0, self.n_links))
+
+    def reset(self, noise, episodes=None) -> np.ndarray:
+        noise = np.asarray(noise, dtype=np.float64)
+        if noise.ndim != 2 or noise.shape[1] != 0:
+            raise ValueError(f'reset noise must have shape (B, 0), got {noise.shape}')
+        self._q = np.zeros((noise.shape[0], self.n_links))
+        return self._q.copy()
+
+    def step(self, actions, noise):
+        """Serve an independent set per row (B, N), then Bernoulli arrivals from ``noise`` (B, N)."""
+        b, n = self._q.shape
+        d = _service(actions, b, n, is_independent)
+        noise = np.asarray(noise, dtype=np.float64)
+        if noise.shape != (b, n):
+            raise ValueError(f'step noise must have shape ({b}, {n}), got {noise.shape}')
+        reward = -_row_sum(self._q)
+        self._q = np.minimum(self.buffer, np.maximum(self._q - d, 0.0) + (noise < self.arrival_rates))
+        return self._q.copy(), reward, np.zeros(b, dtype=bool)
+
+
+def _row_sum(x):
+    """Sum over the columns left to right (the same floats for any batch size)."""
+    acc = np.zeros(len(x))
+    for j in range(x.shape[1]):
+        acc = acc + x[:, j]
+    return acc
+
+
+class _SetController:
+    def __init__(self, n_links, name):
+        self.n_links = _check_n(n_links)
+        self.name = _check_name(name)
+        self.sets = independent_sets(self.n_links)
+        self._m = set_matrix(self.n_links)
+        # members[k] = 0-based links of set k (for explicit sums, no BLAS)
+        self._members = [[j - 1 for j in s] for s in self.sets]
+
+    def _weights(self, x):
+        """W[b, k] = sum_{j in set k} x[b, j], summed explicitly."""
+        w = np.zeros((len(x), len(self.sets)))
+        for k, mem in enumerate(self._members):
+            for j in mem:
+                w[:, k] += x[:, j]
+        return w
+
+
+class MaxWeight(_SetController):
+    """Max Weight: serve the independent set with the largest total backlog (ties: first set)."""
+
+    def __init__(self, n_links: int = 4, name: str = 'max_weight'):
+        super().__init__(n_links, name)
+
+    def act(self, states) -> np.ndarray:
+        s = _states(states, self.n_links)
+        return self._m[np.argmax(self._weights(s), axis=1)]
+
+
+class MaxEgressRate(_SetController):
+    """Max Egress Rate: serve the set with most non-empty queues; ties by Max Weight, then order."""
+
+    def __init__(self, n_links: int = 4, name: str = 'max_egress'):
+        super().__init__(n_links, name)
+
+    def act(self, states) -> np.ndarray:
+        s = _states(states, self.n_links)
+        egress = self._weights((s > 0).astype(np.float64))
+        weight = self._weights(s)
+        best = egress == egress.max(axis=1, keepdims=True)
+        return self._m[np.argmax(np.where(best, weight, -np.inf), axis=1)]
+
+
+class FixedSet:
+    """Serve a fixed independent set (1-based links) in every slot, e.g. the paper's {1, 3}."""
+
+    def __init__(self, links, n_links: int = 4, name: str | None = None):
+        self.n_links = _check_n(n_links)
+        links = tuple(sorted(int(j) for j in links))
+        if any(j < 1 or j > self.n_links for j in links) or len(set(links)) != len(links):
+            raise ValueError(f'set must list distinct links in 1..{self.n_links}, got {links}')
+        if any(b - a < 2 for a, b in zip(links, links[1:])):
+            raise ValueError(f'set {links} is not independent: adjacent links interfere')
+        self.links = links
+        self.name = _check_name(('set_' + ''.join(map(str, links)) if links else 'set_none') if name is None else name)
+        self._d = np.zeros(self.n_links)
+        self._d[[j - 1 for j in links]] = 1.0
+
+    def act(self, states) -> np.ndarray:
+        s = _states(states, self.n_links)
+        return np.broadcast_to(self._d, s.shape).copy()
+
+
+def path_graph_controllers(n_links: int = 4):
+    """The paper's five base controllers: MW, MER, {1,3}, {2,4}, {1,4} (needs n_links >= 4)."""
+    return [MaxWeight(n_links), MaxEgressRate(n_links), FixedSet((1, 3), n_links), FixedSet((2, 4), n_links),
+            FixedSet((1, 4), n_links)]
+
+
+@dataclass
+class DelayRow:
+    """One row of Table 2: mean packet delay (slots) over the trials and its standard deviation."""
+
+    mean: float
+    std: float
+    trials: int
+    horizon: int
+    per_trial: np.ndarray = field(default=None, compare=False, repr=False)  # (trials,) values
+
+
+def mean_delays(rows=None, trials: int = 200, horizon: int = TABLE2_HORIZON, seed: int = 0,
+                plant: PathGraph | None = None):
+    """Table 2: mean packet delay of controllers or mixtures, by Little's law.
+
+    Each trial is one episode of ``horizon`` slots from empty queues. Its delay is the
+    time-average total backlog over the states t = 0..horizon-1 (minus the mean reward) divided by
+    the total arrival rate sum_j lambda_j (Little's law, L = lambda W). The fixed sets never serve
+    two of the links, whose queues grow like 0.495 t, so their "delay" is about horizon / 4 and
+    has no steady state; ``TABLE2_HORIZON = 320`` is where they come closest to the paper's ~80.
+
+    Measured (seed 0, 200 trials, horizon 320): Max Weight 7.74 (std 2.46), Max Egress Rate 7.13
+    (2.33), {1,3} 79.97 (3.16), {2,4} 80.44 (3.57), {1,4} 80.13 (3.38); MER is better than MW in
+    198 of the 200 paired trials and never worse. The paper's 22.11 and 20.96 for MW and MER are
+    not reached at a horizon where the fixed sets sit at ~80: at load 0.99 MW and MER relax very
+    slowly (horizon 4000: 21.1 and 18.8, fixed sets 441 as the unserved queues hit the cap;
+    16000: 29.8 and 26.1). See :func:`discounted_backlogs` for a reading that matches the fixed
+    sets and the paper's "standard deviation" better.
+
+    Parameters
+    ----------
+    rows : dict label -> spec, or sequence of controllers, optional
+        A spec is a controller or ``(controllers, probabilities)`` for an i.i.d. per-tick mixture.
+        Default: the paper's five controllers.
+    trials, horizon, seed : int
+        Episodes per row (the same arrivals for every row), their length, and the seed of the
+        :class:`improper_mixer.streams.BlockStream` plant and selection streams.
+    plant : PathGraph, optional
+        Default ``PathGraph()`` (4 links, 0.495).
+
+    Returns
+    -------
+    dict label -> DelayRow
+        ``std`` is the standard deviation of the per-trial delays (not of their mean);
+        ``per_trial`` holds them (trial i of every row saw the same arrivals, so rows can be
+        compared pairwise).
+    """
+    plant = PathGraph() if plant is None else plant
+    total_rate = float(plant.arrival_rates.sum())
+    if total_rate <= 0:
+        raise ValueError("Little's law needs a positive total arrival rate")
+    out = {}
+    for label, batch in _run_rows(rows, trials, horizon, 1.0, seed, plant):
+        delay = -batch.rewards.mean(axis=1) / total_rate
+        out[label] = DelayRow(float(delay.mean()), float(delay.std(ddof=1)) if trials > 1 else 0.0,
+                              int(trials), int(horizon), delay)
+    return out
+
+
+def discounted_backlogs(rows=None, trials: int = 200, horizon: int = 30, gamma: float = 0.9, seed: int = 0,
+                        plant: PathGraph | None = None):
+    """Mean discounted backlog J = E sum_{t<horizon} gamma^t sum_j Q_j(t) and its standard error.
+
+    Not a delay, but our best reading of how Table 2 was produced. With the appendix's
+    lt = 30, gamma = 0.9 (and seed 0, 200 trials) the fixed sets give J = 81.6, 82.1, 82.9 with
+    standard errors 0.96-1.01 (paper: 80.10, 80.22, 80.13 with "standard deviation" 0.90-0.92,
+    which matches a standard error over 200 trials, not the per-trial spread of ~13.6). Max
+    Weight and Max Egress Rate give 36.8 and 35.6 (s.e. 0.77, 0.72) under the paper's stated
+    dynamics, service before arrivals, against the paper's 22.11 and 20.96; if instead the
+    slot's arrivals join before the scheduler acts (not what Sec. 3.2 writes, and not what this
+    plant does) they come to about 24.5 and 23.3, with the fixed sets at about 82. Either way the
+    ranking MER < MW < fixed sets is the paper's. ``std`` of the returned rows is the standard
+    error of the mean.
+    """
+    if not (0.0 < gamma <= 1.0):
+        raise ValueError(f'gamma must lie in (0, 1], got {gamma}')
+    plant = PathGraph() if plant is None else plant
+    out = {}
+    for label, batch in _run_rows(rows, trials, horizon, gamma, seed, plant):
+        j = -batch.returns
+        se = float(j.std(ddof=1) / np.sqrt(trials)) if trials > 1 else 0.0
+        out[label] = DelayRow(float(j.mean()), se, int(trials), int(horizon), j)
+    return out
+
+
+def _run_rows(rows, trials, horizon, gamma, seed, plant):
+    """Roll out every row on the same arrivals; yields (label, EpisodeBatch)."""
+    from improper_mixer.rollout import rollout
+    from improper_mixer.streams import PLANT, SELECTION, BlockStream
+
+    if int(trials) != trials or trials < 1 or int(horizon) != horizon or horizon < 1:
+        raise ValueError(f'trials and horizon must be positive integers, got {trials}, {horizon}')
+    trials, horizon = int(trials), int(horizon)
+    if rows is None:
+        rows = path_graph_controllers(plant.n_links)
+    if not isinstance(rows, dict):
+        rows = {c.name: c for c in rows}
+    noise = BlockStream(seed, PLANT, plant.start_noise_dim + horizon * plant.step_noise_dim).blocks(np.arange(trials))
+    unif = BlockStream(seed, SELECTION, horizon).blocks(np.arange(trials))
+    for label, spec in rows.items():
+        if isinstance(spec, tuple):
+            ctrls, p = list(spec[0]), np.asarray(spec[1], dtype=np.float64)
+            if p.shape != (len(ctrls),) or np.any(p < 0) or not np.isclose(p.sum(), 1.0):
+                raise ValueError(f'{label}: probabilities must be a distribution over its {len(ctrls)} controllers')
+        else:
+            ctrls, p = [spec], np.ones(1)
+        yield label, rollout(plant, ctrls, np.broadcast_to(p, (trials, len(p))), horizon, gamma, noise, unif)
