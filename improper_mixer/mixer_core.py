@@ -102,11 +102,14 @@ class MixerConfig:
                              f'gradient oracle), got {est!r}')
 
         def positive(key, kind=float, allow_zero=False):
-            v = p.get(key)
+            raw = p.get(key)
             try:
-                v = kind(v)
-            except (TypeError, ValueError):
-                raise ValueError(f'parameter {key!r} must be a {kind.__name__}, got {v!r}') from None
+                v = kind(raw)
+                if kind is int and float(raw) != v:
+                    raise ValueError
+            except (TypeError, ValueError, OverflowError):
+                what = 'an integer' if kind is int else 'a number'
+                raise ValueError(f'parameter {key!r} must be {what}, got {raw!r}') from None
             if kind is float and not math.isfinite(v):
                 raise ValueError(f'parameter {key!r} must be finite, got {v}')
             if v < 0 or (v == 0 and not allow_zero):
