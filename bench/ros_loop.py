@@ -8,7 +8,8 @@ the plant steps and publishes ``plant/reward`` and the next state. The bare loop
 hops (state -> 2 controllers -> mixer -> plant) with minimal Python callbacks, the same message
 types and QoS, and no physics, learning, clock or resets: the ceiling for rclpy on this machine.
 
-Both are measured in the same run, in two layouts:
+Both are measured in the same run, interleaved (bare, graph, bare, graph...; ``--repeat`` times,
+medians reported, since the machine's load drifts), in two layouts:
 
 * ``processes``: plant, controllers and mixer are separate processes (the real graph via
   ``improper-mixer-run --layout processes``);
@@ -27,6 +28,7 @@ import json
 import os
 import pathlib
 import signal
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -40,9 +42,15 @@ BARE_CONTROLLERS = ('c1', 'c2')
 
 
 # -- the bare loop --------------------------------------------------------------------------------
-def _bare_nodes(roles, ticks: int, warmup: int, namespace: str):
-    """Build the bare loop's nodes for ``roles`` (subset of plant, c1, c2, mixer)."""
+def _bare_nodes(roles, ticks: int, warmup: int, namespace: str, full: bool = False):
+    """Build the bare loop's nodes for ``roles`` (subset of plant, c1, c2, mixer).
+
+    ``full``: also the rest of the protocol's traffic with no-op callbacks (the plant publishes
+    reward and /clock, everyone but the plant reads /clock, the mixer reads state and reward and
+    publishes its selection), to tell the protocol's cost from our nodes' Python.
+    """
     from rclpy.node import Node
+    from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
     from sim_nodes.node_common import STREAM_QOS
@@ -52,6 +60,11 @@ def _bare_nodes(roles, ticks: int, warmup: int, namespace: str):
             super().__init__('plant', namespace=namespace)
             self.pub = self.create_publisher(JointState, '~/state', STREAM_QOS)
             self.create_subscription(JointState, '~/command', self.on_command, STREAM_QOS)
+            if full:
+                self.reward_pub = self.create_publisher(JointState, '~/reward', STREAM_QOS)
+                self.clock_pub = self.create_publisher(Clock, '/clock', 1)
+                self.reward = JointState(name=['reward', 'terminated'], position=[0.0, 0.0])
+                self.clock = Clock()
             self.msg = JointState()
             self.msg.name = ['queue_1', 'queue_2']
             self.msg.position = [0.0, 0.0]
@@ -78,6 +91,11 @@ def _bare_nodes(roles, ticks: int, warmup: int, namespace: str):
         def on_command(self, msg):
             if msg.header.stamp.nanosec != self.tick:
                 return
+            if full:
+                self.reward.header.stamp = msg.header.stamp
+                self.reward_pub.publish(self.reward)
+                self.clock.clock.nanosec = self.tick + 1
+                self.clock_pub.publish(self.clock)
             self.tick += 1
             if self.tick == warmup:
                 self.t_start = time.perf_counter()
@@ -91,6 +109,8 @@ def _bare_nodes(roles, ticks: int, warmup: int, namespace: str):
             super().__init__(name, namespace=namespace)
             self.pub = self.create_publisher(JointState, '~/command', STREAM_QOS)
             self.create_subscription(JointState, 'plant/state', self.on_state, STREAM_QOS)
+            if full:
+                self.create_subscription(Clock, '/clock', lambda m: None, 1)
             self.out = JointState()
             self.out.name = ['queue_1', 'queue_2']
             self.out.position = [1.0, 0.0]
@@ -103,6 +123,12 @@ def _bare_nodes(roles, ticks: int, warmup: int, namespace: str):
         def __init__(self):
             super().__init__('mixer', namespace=namespace)
             self.pub = self.create_publisher(JointState, 'plant/command', STREAM_QOS)
+            if full:
+                self.create_subscription(Clock, '/clock', lambda m: None, 1)
+                self.create_subscription(JointState, 'plant/state', lambda m: None, STREAM_QOS)
+                self.create_subscription(JointState, 'plant/reward', lambda m: None, STREAM_QOS)
+                self.selected = self.create_publisher(JointState, '~/selected', STREAM_QOS)
+                self.sel = JointState(name=['c'], position=[0.0])
             for i, c in enumerate(BARE_CONTROLLERS):
                 self.create_subscription(JointState, f'{c}/command', lambda m, i=i: self.on_command(i, m),
                                          STREAM_QOS)
@@ -110,6 +136,9 @@ def _bare_nodes(roles, ticks: int, warmup: int, namespace: str):
         def on_command(self, i, msg):
             # alternate the selected controller; forward its command for the tick
             if i == msg.header.stamp.nanosec % len(BARE_CONTROLLERS):
+                if full:
+                    self.sel.header.stamp = msg.header.stamp
+                    self.selected.publish(self.sel)
                 self.pub.publish(msg)
 
     out = []
@@ -123,14 +152,14 @@ def _bare_nodes(roles, ticks: int, warmup: int, namespace: str):
     return out
 
 
-def _bare_role_main(roles, ticks, warmup, namespace, executor):
+def _bare_role_main(roles, ticks, warmup, namespace, executor, full=False):
     """Run some bare nodes in this process; the plant's process prints the rate."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
     from sim_nodes.node_common import spin_nodes, make_executor
     rclpy.init()
-    nodes = _bare_nodes(roles, ticks, warmup, namespace)
+    nodes = _bare_nodes(roles, ticks, warmup, namespace, full)
     plant = next((n for n in nodes if n.get_name() == 'plant'), None)
     try:
         spin_nodes(nodes, make_executor(executor), until=(lambda: plant.result is not None) if plant else None)
@@ -160,10 +189,11 @@ def _stop(procs, grace=5.0):
             p.wait()
 
 
-def bare_loop(layout: str, ticks: int, executor: str, env, workdir: pathlib.Path, timeout: float) -> float:
+def bare_loop(layout: str, ticks: int, executor: str, env, workdir: pathlib.Path, timeout: float,
+              full: bool = False) -> float:
     warmup = max(100, ticks // 10)
     base = [sys.executable, str(pathlib.Path(__file__).resolve()), '--bare-role']
-    common = ['--ticks', str(ticks), '--warmup', str(warmup), '--executor', executor]
+    common = ['--ticks', str(ticks), '--warmup', str(warmup), '--executor', executor] + (['--full'] if full else [])
     groups = [['plant', 'c1', 'c2', 'mixer']] if layout == 'single' else [['c1'], ['c2'], ['mixer'], ['plant']]
     procs, logs = [], []
     try:
@@ -190,7 +220,7 @@ def bare_loop(layout: str, ticks: int, executor: str, env, workdir: pathlib.Path
 
 # -- the scenario graph ---------------------------------------------------------------------------
 def scenario_graph(layout: str, scenario: str, ticks: int, executor: str, env, workdir: pathlib.Path,
-                   timeout: float) -> dict:
+                   timeout: float, extra=()) -> dict:
     """Run the real graph through improper-mixer-run; time it from the mixer's progress messages."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -206,7 +236,8 @@ def scenario_graph(layout: str, scenario: str, ticks: int, executor: str, env, w
     out = workdir / f'run-{layout}'
     exe = ROOT / 'install' / 'improper_mixer' / 'lib' / 'improper_mixer' / 'improper-mixer-run'
     cmd = [str(exe), scenario, '--iterations', str(iterations), '--estimator', 'score', '--episodes',
-           str(episodes), '--out', str(out), '--no-bag', '--layout', layout, '--timeout', str(timeout)]
+           str(episodes), '--out', str(out), '--no-bag', '--layout', layout, '--timeout', str(timeout),
+           '--set', f'mixer.executor={executor}', *extra]
     if 'ROS_DOMAIN_ID' in env:
         cmd += ['--domain-id', env['ROS_DOMAIN_ID']]
     env = dict(env, IMPROPER_MIXER_EXECUTOR=executor)
@@ -252,34 +283,57 @@ def main(argv=None) -> int:
     ap.add_argument('--timeout', type=float, default=300.0)
     ap.add_argument('--json', action='store_true', help='print one JSON object as the last line')
     ap.add_argument('--bare-only', action='store_true', help='measure only the bare loop')
+    ap.add_argument('--repeat', type=int, default=3, help='measurements per layout (medians are reported)')
     ap.add_argument('--bare-role', help=argparse.SUPPRESS)
+    ap.add_argument('--full', action='store_true', help=argparse.SUPPRESS)
+    ap.add_argument('--protocol', action='store_true',
+                    help='also time a bare loop carrying the whole protocol (reward, /clock, selection)')
     ap.add_argument('--warmup', type=int, default=300, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     from sim_nodes.node_common import DEFAULT_EXECUTOR
     executor = args.executor or os.environ.get('IMPROPER_MIXER_EXECUTOR', DEFAULT_EXECUTOR)
     if args.bare_role:
-        _bare_role_main(args.bare_role.split(','), args.ticks, args.warmup, '/bench', executor)
+        _bare_role_main(args.bare_role.split(','), args.ticks, args.warmup, '/bench', executor, args.full)
         return 0
     env = dict(os.environ)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     if args.domain_id is not None:
         env['ROS_DOMAIN_ID'] = str(args.domain_id)
-    figures = {'executor': executor, 'ticks': args.ticks, 'scenario': args.scenario}
+    figures = {'executor': executor, 'ticks': args.ticks, 'scenario': args.scenario, 'repeat': args.repeat}
     with tempfile.TemporaryDirectory(prefix='ros-loop-') as tmp:
         work = pathlib.Path(tmp)
         for layout in args.layouts.split(','):
-            bare = bare_loop(layout, args.ticks, executor, env, work, args.timeout)
-            if args.bare_only:
-                figures[f'bare_{layout}_ticks_per_s'] = round(bare, 1)
-                print(f'{layout:>9}: bare loop {bare:8.1f} ticks/s', flush=True)
-                continue
-            graph = scenario_graph(layout, args.scenario, args.ticks, executor, env, work, args.timeout)
+            bares, graphs, ratios, fulls = [], [], [], []
+            for _ in range(args.repeat):
+                # interleaved, so a change of the machine's load hits both sides of a ratio
+                bares.append(bare_loop(layout, args.ticks, executor, env, work, args.timeout))
+                if args.protocol:
+                    fulls.append(bare_loop(layout, args.ticks, executor, env, work, args.timeout, full=True))
+                if args.bare_only:
+                    continue
+                g = scenario_graph(layout, args.scenario, args.ticks, executor, env, work, args.timeout)
+                graphs.append(g['ticks_per_s'])
+                ratios.append(g['ticks_per_s'] / bares[-1])
+            bare = statistics.median(bares)
             figures[f'bare_{layout}_ticks_per_s'] = round(bare, 1)
-            figures[f'graph_{layout}_ticks_per_s'] = round(graph['ticks_per_s'], 1)
-            figures[f'ratio_{layout}'] = round(graph['ticks_per_s'] / bare, 3)
-            print(f'{layout:>9}: scenario graph {graph["ticks_per_s"]:8.1f} ticks/s '
-                  f'({graph["ticks"]} ticks in {graph["seconds"]:.2f} s), bare loop {bare:8.1f} ticks/s, '
-                  f'ratio {graph["ticks_per_s"] / bare:.2f} (target >= 0.5)', flush=True)
+            if args.bare_only:
+                print(f'{layout:>9}: bare loop {bare:8.1f} ticks/s (runs: {", ".join(f"{b:.0f}" for b in bares)})',
+                      flush=True)
+                continue
+            graph, ratio = statistics.median(graphs), statistics.median(ratios)
+            figures[f'graph_{layout}_ticks_per_s'] = round(graph, 1)
+            figures[f'ratio_{layout}'] = round(ratio, 3)
+            figures[f'runs_{layout}'] = [{'bare': round(b, 1), 'graph': round(g, 1)} for b, g in zip(bares, graphs)]
+            print(f'{layout:>9}: scenario graph {graph:8.1f} ticks/s, bare loop {bare:8.1f} ticks/s, '
+                  f'ratio {ratio:.2f} (target >= 0.5; medians of {args.repeat}: graph '
+                  f'{", ".join(f"{g:.0f}" for g in graphs)}, bare {", ".join(f"{b:.0f}" for b in bares)})',
+                  flush=True)
+            if fulls:
+                full = statistics.median(fulls)
+                figures[f'bare_protocol_{layout}_ticks_per_s'] = round(full, 1)
+                figures[f'ratio_protocol_{layout}'] = round(graph / full, 3)
+                print(f'{layout:>9}: bare loop carrying the whole protocol {full:8.1f} ticks/s; graph / that = '
+                      f'{graph / full:.2f}', flush=True)
     if args.json:
         print(json.dumps(figures))
     return 0

@@ -78,11 +78,11 @@ class ExperimentSpec:
 
 SPECS = {
     'cartpole-asymmetric': ExperimentSpec(
-        'cartpole-asymmetric', 'cartpole', 3000, ('k_opt',),
+        'cartpole-asymmetric', 'cartpole', 2000, ('k_opt',),
         '{K_opt, K_opt + Delta}: the corner K_opt is optimal (Sec. 6.1, Fig. 3a)',
         {'final_probabilities': [1.0, 0.0], 'note': 'converges to the best controller K_opt'}),
     'cartpole-symmetric': ExperimentSpec(
-        'cartpole-symmetric', 'cartpole', 3000, ('k_minus', 'k_plus'),
+        'cartpole-symmetric', 'cartpole', 2000, ('k_minus', 'k_plus'),
         '{K_opt - Delta, K_opt + Delta}: a strict mixture stabilises (Sec. 6.1, Fig. 3b, Table 1)',
         {'final_probabilities': [0.53, 0.47],
          'falls_table': {'K_opt + Delta': {'mean_rounds': 403, 'falls': 38},
@@ -101,7 +101,7 @@ SPECS = {
         'two queues, arrivals (0.3, 0.4) (Sec. 6.2, Fig. 4b)',
         {'note': 'converges to the best (interior) mixture; no number given'}, reference=('lqf',)),
     'queues-lqf': ExperimentSpec(
-        'queues-lqf', 'queues', 2000, ('lqf',),
+        'queues-lqf', 'queues', 6000, ('lqf',),
         'three experts: always q1, always q2, LQF; LQF optimal (Sec. 6.2, Fig. 4d)',
         {'final_probabilities': [0.0, 0.0, 1.0]}),
     'queues-nonstationary': ExperimentSpec(
@@ -116,7 +116,7 @@ SPECS = {
                     'set_24': [80.22, 0.90], 'set_14': [80.13, 0.91]},
          'note': 'Table 2: mean packet delay (time slots) over 200 trials and its standard deviation'}),
     'chain-mdp': ExperimentSpec(
-        'chain-mdp', 'finite', 2000, None,
+        'chain-mdp', 'finite', 1000, None,
         '10-state chain, K_1 hesitates at s_5, K_2 at s_6; (K_1 + K_2)/2 optimal (Sec. 6.3, Fig. 6)',
         {'final_probabilities': [0.5, 0.5], 'values_closed_form_paper': 'see result.paper_chain_values'},
         exact_learning_rate=10.0),
@@ -130,7 +130,7 @@ EXPERIMENTS = tuple(SPECS)
 
 # Settings a caller may override (CLI flags map onto them).
 _LEARNER_KEYS = ('estimator', 'learning_rate', 'runs', 'rollouts', 'episodes', 'episode_length', 'alpha',
-                 'rescale', 'gamma', 'dwell_ticks', 'seed', 'theta0')
+                 'rescale', 'gamma', 'dwell_ticks', 'seed', 'theta0', 'plant_crn')
 
 
 def _jsonable(x):
@@ -274,9 +274,11 @@ class Experiment:
             out.update(runs=runs, rollouts=int(s['rollouts']),
                        alpha=float(s['alpha']) if float(s['alpha']) > 0 else 1.0 / math.sqrt(runs),
                        rescale=float(s['rescale']) if float(s['rescale']) > 0 else None,
-                       common_random_numbers=self.estimator == 'two-sided')
+                       common_random_numbers=self.estimator == 'two-sided', plant_crn=self.plant_crn)
         elif self.estimator == 'score':
             out.update(episodes=int(s['episodes']))
+        if self.estimator != 'two-sided':
+            out['plant_crn'] = self.plant_crn
         return out
 
     def _theta0(self, trial: int):
@@ -317,10 +319,20 @@ class Experiment:
             rescale=float(s['rescale']) if float(s['rescale']) > 0 else None,
             episodes=int(s['episodes']), theta0=theta0, gradient_fn=grad_fn)
 
+    @property
+    def plant_crn(self) -> bool:
+        """Whether episodes sharing a noise key share the plant's noise block (common random numbers).
+
+        Default: on for the two-sided estimator (offline only). ``plant_crn=False`` reproduces what
+        a ROS graph does, where the simulator draws block k at its k-th reset whatever the key.
+        """
+        crn = self.settings.get('plant_crn')
+        return self.estimator == 'two-sided' if crn is None else bool(crn)
+
     def runner(self, trials: int) -> OfflineRunner:
         return OfflineRunner(self.plant, self.controllers, self.episode_length, self.gamma, seed=self.seed,
                              n_trials=trials, dwell_ticks=self.dwell_ticks,
-                             common_random_numbers=self.estimator == 'two-sided')
+                             common_random_numbers=self.plant_crn)
 
     # -- schedule (non-stationary queues) -------------------------------------------------------
     def phases(self):
@@ -690,7 +702,7 @@ def _plot(exp: Experiment, result, probs, mean_returns, out, switches):
                                           'V(mu) (exact)'))
     elif len(mean_returns):
         for k, v in result.get('always_serve_cost_bound', {}).items():
-            refs[f'paper bound -{k}'] = -v
+            refs[f"paper's bound on -cost({k})"] = -v
         x = np.arange(1, len(mean_returns) + 1)
         files.append(plotting.plot_values(out / 'values.png', x, np.nanmean(mean_returns, axis=1),
                                           np.nanstd(mean_returns, axis=1), refs,
@@ -736,6 +748,8 @@ def _parser():
     p.add_argument('--rescale', type=float, default=None, help='GradEst g <- c g/||g|| (0: off)')
     p.add_argument('--gamma', type=float, default=None, help='discount factor')
     p.add_argument('--dwell-ticks', type=int, default=None)
+    p.add_argument('--no-plant-crn', action='store_true',
+                   help='two-sided without common plant noise (what a ROS graph can do)')
     p.add_argument('--theta0', default=None,
                    help="initial weights: a number, M comma-separated numbers, 'ones' (paper: all 1) or 'random' "
                         "(p0 ~ Dirichlet(1,...,1) per trial)")
@@ -765,7 +779,8 @@ def main(argv=None) -> int:
             estimator=args.estimator, learning_rate=args.learning_rate, runs=args.runs,
             rollouts=args.rollouts, episodes=args.episodes, episode_length=args.episode_length,
             alpha=args.alpha, rescale=args.rescale, dwell_ticks=args.dwell_ticks, gamma=args.gamma,
-            theta0=_theta0_arg(args.theta0), params=params or None)
+            theta0=_theta0_arg(args.theta0), params=params or None,
+            plant_crn=False if args.no_plant_crn else None)
     except ValueError as exc:
         print(f'improper-mixer-experiment: error: {exc}', file=sys.stderr)
         return 2

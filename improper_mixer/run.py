@@ -491,9 +491,18 @@ def run_single(sc, plan, namespace, out: pathlib.Path, env, timeout: float, quie
         executor = make_executor()
         for n in nodes:
             executor.add_node(n)
+        done = mixer.done
+        style = os.environ.get('IMPROPER_MIXER_SPIN', 'once')
         try:
-            while rclpy.ok() and not mixer.done.done():
-                executor.spin_once(timeout_sec=0.1)
+            while rclpy.ok() and not done.done():
+                if style == 'future':
+                    executor.spin_until_future_complete(done, timeout_sec=0.5)
+                else:
+                    # 200 events per ok()/timeout check: the checks cost more than a tick's callbacks
+                    for _ in range(200):
+                        executor.spin_once(timeout_sec=0.1)
+                        if done.done():
+                            break
                 if timeout > 0 and time.monotonic() - t0 > timeout:
                     failures.append(('mixer', f'--timeout {timeout:.0f} s passed before the run finished'))
                     break

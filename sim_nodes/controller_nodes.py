@@ -25,7 +25,7 @@ from sensor_msgs.msg import JointState
 from improper_mixer import scenarios
 
 from .node_common import (CONTROLLER_COMMAND_TYPES, STREAM_QOS, StateCodec, command_codec, declare_defaults,
-                          parameters_dict, run_node)
+                          parameters_dict, parse_joint_state, run_node)
 
 __all__ = ['ControllerNode', 'linear_feedback_main', 'queue_controller_main', 'CONTROLLER_DEFAULTS']
 
@@ -59,7 +59,8 @@ class ControllerNode(Node):
         self.malformed = 0
         self.answered = 0
         self.pub = self.create_publisher(msg_class, '~/command', STREAM_QOS)
-        self.sub = self.create_subscription(JointState, str(params['state_topic']), self._on_state, STREAM_QOS)
+        self.sub = self.create_subscription(JointState, str(params['state_topic']), self._on_state, STREAM_QOS,
+                                            raw=True)
         self.get_logger().info(f'{kind} controller {self.get_name()} ({self.controller!r}), state from '
                                f'{self.sub.topic_name}, commands on {self.pub.topic_name}')
 
@@ -68,24 +69,22 @@ class ControllerNode(Node):
         self.codec = StateCodec.for_controller_kind(self.kind, self.state_dim)
         self._state = np.zeros((1, self.state_dim))
         self.cmd = None  # built from the first action (its size names the queues)
-        self._msg = None
 
-    def _on_state(self, msg) -> None:
-        if self.kind == 'queue' and len(msg.position) != self.state_dim and len(msg.position) > 0:
-            self._resize(len(msg.position))
-        if not self.codec.decode(msg, self._state):
+    def _on_state(self, buf) -> None:
+        # serialized in, serialized out (node_common): the stamp's 8 bytes are copied as they came
+        stamp, position, velocity = parse_joint_state(buf)
+        if self.kind == 'queue' and len(position) != self.state_dim and len(position) > 0:
+            self._resize(len(position))
+        if not self.codec.decode(position, velocity, self._state):
             self.malformed += 1
             self.get_logger().warning(f'ignoring a state of the wrong size ({self.malformed} so far)',
                                       throttle_duration_sec=5.0)
             return
         action = self.controller.act(self._state)
-        out = self._msg
-        if out is None:
-            self.cmd = command_codec(self.command_type, int(np.shape(action)[-1]))
-            out = self._msg = self.cmd.new_message()
-        self.cmd.fill(out, action[0])
-        out.header.stamp = msg.header.stamp
-        self.pub.publish(out)
+        cmd = self.cmd
+        if cmd is None:
+            cmd = self.cmd = command_codec(self.command_type, int(np.shape(action)[-1]))
+        self.pub.publish(cmd.pack(stamp, action[0]))
         self.answered += 1
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import array
 import math
 import os
+import struct
 
 import numpy as np
 import rclpy
@@ -26,8 +27,9 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 __all__ = ['STREAM_QOS', 'LATCHED_QOS', 'CLOCK_QOS', 'PLANT_COMMAND_TYPES', 'CONTROLLER_COMMAND_TYPES',
-           'StateCodec', 'WrenchCommandCodec', 'JointCommandCodec', 'command_codec', 'declare_defaults',
-           'parameters_dict', 'make_executor', 'spin_nodes', 'run_node', 'stamp_ns']
+           'StateCodec', 'WrenchCommandCodec', 'JointCommandCodec', 'command_codec', 'JointStatePacker',
+           'WrenchPacker', 'pack_clock', 'parse_joint_state', 'parse_wrench_force_x', 'declare_defaults',
+           'parameters_dict', 'make_executor', 'spin_nodes', 'run_node', 'stamp_ns', 'DEFAULT_EXECUTOR']
 
 # docs/design.md: reliable, keep_last depth 100 for state/command/reward/selected.
 STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
@@ -47,8 +49,168 @@ def stamp_ns(stamp) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
+# -- raw CDR -----------------------------------------------------------------------------------
+# The hot loop reads and writes the serialized messages itself (subscriptions with raw=True,
+# publish(bytes)): building and parsing Python message objects was most of a tick's Python time.
+# The bytes are exactly what rclpy.serialization.serialize_message produces (XCDR1 little endian;
+# alignment relative to the end of the 4-byte encapsulation header), except that padding bytes
+# are zeros; test_nodes checks every codec against rclpy's (de)serializer.
+_ENCAP = b'\x00\x01\x00\x00'
+_U32 = struct.Struct('<I')
+_STAMP = struct.Struct('<iI')
+
+
+def _cdr_string(text: str, off: int):
+    """(bytes, new offset) of a CDR string at relative offset ``off`` (4-aligned length + NUL)."""
+    pad = (-off) % 4
+    data = text.encode() + b'\0'
+    return b'\0' * pad + _U32.pack(len(data)) + data, off + pad + 4 + len(data)
+
+
+class _Layout:
+    """Builds the constant parts of a message with fixed names and array sizes."""
+
+    def __init__(self):
+        self.parts = []     # bytes constants and ('d', n) double slots
+        self.off = 8        # relative offset after the stamp
+
+    def const(self, data: bytes):
+        self.parts.append(data)
+        self.off += len(data)
+
+    def string(self, text: str):
+        data, self.off = _cdr_string(text, self.off)
+        self.parts.append(data)
+
+    def align(self, n: int):
+        pad = (-self.off) % n
+        if pad:
+            self.const(b'\0' * pad)
+
+    def count(self, n: int):
+        self.align(4)
+        self.const(_U32.pack(n))
+
+    def doubles(self, n: int):
+        self.count(n)
+        if n:
+            self.align(8)
+            self.parts.append(('d', n))
+            self.off += 8 * n
+
+    def build(self):
+        """(format of the whole message after the stamp, constant args) for one struct.pack."""
+        fmt, consts = ['<4siI'], []
+        for p in self.parts:
+            if isinstance(p, bytes):
+                fmt.append(f'{len(p)}s')
+                consts.append(p)
+            else:
+                fmt.append(f'{p[1]}d')
+                consts.append(None)  # slot
+        return ''.join(fmt), consts
+
+
+def _skip_string(buf, off: int) -> int:
+    off += (-off) % 4
+    (n,) = _U32.unpack_from(buf, 4 + off)
+    return off + 4 + n
+
+
+def _read_doubles(buf, off: int):
+    off += (-off) % 4
+    (n,) = _U32.unpack_from(buf, 4 + off)
+    off += 4
+    if not n:
+        return (), off
+    off += (-off) % 8
+    return struct.unpack_from(f'<{n}d', buf, 4 + off), off + 8 * n
+
+
+def parse_joint_state(buf):
+    """(stamp bytes, position, velocity) of a serialized sensor_msgs/JointState (any names)."""
+    if buf[1] != 1:  # not little-endian CDR: take the slow, general path
+        return _parse_slow(buf)
+    off = _skip_string(buf, 8)             # header.frame_id
+    off += (-off) % 4
+    (n,) = _U32.unpack_from(buf, 4 + off)  # name[]
+    off += 4
+    for _ in range(n):
+        off = _skip_string(buf, off)
+    position, off = _read_doubles(buf, off)
+    velocity, off = _read_doubles(buf, off)
+    return buf[4:12], position, velocity
+
+
+def _parse_slow(buf):
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+    m = deserialize_message(bytes(buf), JointState)
+    return _STAMP.pack(m.header.stamp.sec, m.header.stamp.nanosec), tuple(m.position), tuple(m.velocity)
+
+
+def parse_wrench_force_x(buf):
+    """(stamp bytes, force.x) of a serialized geometry_msgs/WrenchStamped."""
+    if buf[1] != 1:
+        from geometry_msgs.msg import WrenchStamped
+        from rclpy.serialization import deserialize_message
+        m = deserialize_message(bytes(buf), WrenchStamped)
+        return _STAMP.pack(m.header.stamp.sec, m.header.stamp.nanosec), m.wrench.force.x
+    off = _skip_string(buf, 8)
+    off += (-off) % 8
+    return buf[4:12], struct.unpack_from('<d', buf, 4 + off)[0]
+
+
+class JointStatePacker:
+    """Serialized ``sensor_msgs/JointState`` with fixed names and array sizes, in one struct.pack."""
+
+    def __init__(self, names, n_position: int, n_velocity: int = 0, frame_id: str = ''):
+        lay = _Layout()
+        lay.string(frame_id)
+        lay.count(len(names))
+        for n in names:
+            lay.string(n)
+        lay.doubles(n_position)
+        lay.doubles(n_velocity)
+        lay.doubles(0)  # effort
+        fmt, consts = lay.build()
+        self._struct = struct.Struct(fmt)
+        slots = [i for i, c in enumerate(consts) if c is None]
+        self._head = tuple(consts[:slots[0]]) if slots else tuple(consts)
+        self._mid = tuple(consts[slots[0] + 1:slots[1]]) if len(slots) > 1 else \
+            (tuple(consts[slots[0] + 1:]) if slots else ())
+        self._tail = tuple(consts[slots[1] + 1:]) if len(slots) > 1 else ()
+        self.n_position, self.n_velocity = int(n_position), int(n_velocity)
+
+    def pack(self, sec: int, nanosec: int, position, velocity=()) -> bytes:
+        if self.n_velocity:
+            return self._struct.pack(_ENCAP, sec, nanosec, *self._head, *position, *self._mid, *velocity,
+                                     *self._tail)
+        return self._struct.pack(_ENCAP, sec, nanosec, *self._head, *position, *self._mid)
+
+
+class WrenchPacker:
+    """Serialized ``geometry_msgs/WrenchStamped`` carrying a force along x."""
+
+    def __init__(self, frame_id: str = ''):
+        lay = _Layout()
+        lay.string(frame_id)
+        lay.align(8)
+        fmt, consts = lay.build()
+        self._struct = struct.Struct(fmt + '6d')
+        self._consts = tuple(consts)
+
+    def pack(self, sec: int, nanosec: int, force_x: float) -> bytes:
+        return self._struct.pack(_ENCAP, sec, nanosec, *self._consts, force_x, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def pack_clock(sec: int, nanosec: int) -> bytes:
+    """Serialized ``rosgraph_msgs/Clock``."""
+    return _ENCAP + _STAMP.pack(sec, nanosec)
+
+
 class StateCodec:
-    """State row <-> ``JointState`` for one plant kind.
+    """State row <-> serialized ``JointState`` for one plant kind.
 
     ``interleaved`` (cartpole): the row is [p0, v0, p1, v1, ...], published as position=[p0, p1],
     velocity=[v0, v1] under ``joint_names``. Otherwise the row is published as position.
@@ -63,6 +225,7 @@ class StateCodec:
         self.joint_names = list(joint_names)
         if len(self.joint_names) != n:
             raise ValueError(f'{len(self.joint_names)} joint names for a state of {state_dim} entries')
+        self.packer = JointStatePacker(self.joint_names, n, n if interleaved else 0)
 
     @classmethod
     def for_plant_kind(cls, kind: str, state_dim: int) -> 'StateCodec':
@@ -72,36 +235,26 @@ class StateCodec:
     def for_controller_kind(cls, kind: str, state_dim: int) -> 'StateCodec':
         return cls(state_dim, interleaved=(kind == 'linear_feedback'))
 
-    def fill(self, msg, row) -> None:
-        """Write a state row (1-D, length state_dim) into a JointState (name already set)."""
+    def pack(self, sec: int, nanosec: int, row) -> bytes:
+        """The serialized state message of a state row (1-D, length state_dim)."""
         values = row.tolist()
         if self.interleaved:
-            msg.position = array.array('d', values[0::2])
-            msg.velocity = array.array('d', values[1::2])
-        else:
-            msg.position = array.array('d', values)
+            return self.packer.pack(sec, nanosec, values[0::2], values[1::2])
+        return self.packer.pack(sec, nanosec, values)
 
-    def decode(self, msg, out: np.ndarray) -> bool:
-        """Read a JointState into ``out`` (shape (1, state_dim)); False if it has the wrong size."""
-        pos = msg.position
+    def decode(self, position, velocity, out: np.ndarray) -> bool:
+        """Write a state's arrays into ``out`` (shape (1, state_dim)); False if the sizes are wrong."""
         if self.interleaved:
-            vel = msg.velocity
-            if len(pos) * 2 != self.state_dim or len(vel) * 2 != self.state_dim:
+            if len(position) * 2 != self.state_dim or len(velocity) * 2 != self.state_dim:
                 return False
             row = out[0]
-            row[0::2] = pos
-            row[1::2] = vel
+            row[0::2] = position
+            row[1::2] = velocity
         else:
-            if len(pos) != self.state_dim:
+            if len(position) != self.state_dim:
                 return False
-            out[0] = pos
+            out[0] = position
         return True
-
-    def new_message(self):
-        from sensor_msgs.msg import JointState
-        msg = JointState()
-        msg.name = list(self.joint_names)
-        return msg
 
 
 class WrenchCommandCodec:
@@ -115,17 +268,17 @@ class WrenchCommandCodec:
         from geometry_msgs.msg import WrenchStamped
         self.msg_class = WrenchStamped
         self.action_dim = 1
+        self._packer = WrenchPacker()
 
-    def new_message(self):
-        return self.msg_class()
+    def pack(self, stamp: bytes, row) -> bytes:
+        """Serialized command answering the state stamped ``stamp`` (8 raw bytes)."""
+        sec, nanosec = _STAMP.unpack(stamp)
+        return self._packer.pack(sec, nanosec, float(row[0]))
 
-    def fill(self, msg, row) -> None:
-        msg.wrench.force.x = float(row[0])
-
-    def action(self, msg):
-        """The action row as a list of floats, or None when it is malformed or not finite."""
-        x = msg.wrench.force.x
-        return [x] if math.isfinite(x) else None
+    def parse(self, buf):
+        """(stamp bytes, action list or None when malformed / not finite, is_empty)."""
+        stamp, x = parse_wrench_force_x(buf)
+        return stamp, ([x] if math.isfinite(x) else None), False
 
 
 class JointCommandCodec:
@@ -138,24 +291,23 @@ class JointCommandCodec:
         self.msg_class = JointState
         self.action_dim = int(action_dim)
         self.names = list(names) if names is not None else [f'queue_{i + 1}' for i in range(self.action_dim)]
+        self._packer = JointStatePacker(self.names, self.action_dim)
 
-    def new_message(self):
-        msg = self.msg_class()
-        msg.name = list(self.names)
-        return msg
+    def pack(self, stamp: bytes, row) -> bytes:
+        sec, nanosec = _STAMP.unpack(stamp)
+        return self._packer.pack(sec, nanosec, row.tolist())
 
-    def fill(self, msg, row) -> None:
-        msg.position = array.array('d', row.tolist())
-
-    def action(self, msg):
-        pos = msg.position
-        if len(pos) != self.action_dim:
-            return None
-        values = pos.tolist()
-        for v in values:
+    def parse(self, buf):
+        """(stamp bytes, action list or None, empty) — an empty position is the mixer's safe command."""
+        stamp, position, _ = parse_joint_state(buf)
+        if not position:
+            return stamp, None, True
+        if len(position) != self.action_dim:
+            return stamp, None, False
+        for v in position:
             if not math.isfinite(v):
-                return None
-        return values
+                return stamp, None, False
+        return stamp, list(position), False
 
 
 def command_codec(type_name: str, action_dim: int):
@@ -238,12 +390,17 @@ def spin_nodes(nodes, executor=None, until=None) -> None:
 def run_node(factory, args=None) -> int:
     """``main`` of a node process in the ros2/examples style: init, spin, clean exit on SIGINT/SIGTERM."""
     node = None
+    code = 0
     try:
         rclpy.init(args=args)
         node = factory()
         spin_nodes([node])
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except ValueError as exc:  # a bad parameter: say which, without a traceback
+        import sys
+        print(f'error: {exc}', file=sys.stderr, flush=True)
+        code = 2
     finally:
         if node is not None:
             closer = getattr(node, 'close', None)
@@ -251,4 +408,4 @@ def run_node(factory, args=None) -> int:
                 closer()
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return code

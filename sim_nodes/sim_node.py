@@ -26,7 +26,7 @@ and this node produce the same numbers bit for bit.
 """
 from __future__ import annotations
 
-import array
+import struct
 import sys
 
 import numpy as np
@@ -39,10 +39,12 @@ from improper_mixer import scenarios
 from improper_mixer.plant import noise_stride
 from improper_mixer.streams import PLANT, EpisodeStream
 
-from .node_common import (CLOCK_QOS, PLANT_COMMAND_TYPES, STREAM_QOS, StateCodec, command_codec,
-                          declare_defaults, parameters_dict, run_node)
+from .node_common import (CLOCK_QOS, PLANT_COMMAND_TYPES, STREAM_QOS, JointStatePacker, StateCodec, command_codec,
+                          declare_defaults, pack_clock, parameters_dict, run_node)
 
 __all__ = ['SimNode', 'DEFAULT_DT', 'main']
+
+_STAMP = struct.Struct('<iI')
 
 # Sim seconds per tick: the cartpole's tau (gymnasium CartPole-v1), one slot for the queues.
 DEFAULT_DT = {'cartpole': 0.02, 'two_queues': 0.01, 'path_graph': 0.01}
@@ -96,19 +98,18 @@ class SimNode(Node):
         self.rejected = 0
         self.neutral_steps = 0
 
-        # Sim time: the current state's stamp.
+        # Sim time: the current state's stamp (also as the 8 raw CDR bytes commands carry).
         self.t_ns = 0
         self.sec = 0
         self.nsec = 0
+        self.stamp = _STAMP.pack(0, 0)
         self.started = False
         self.terminated = False
 
-        # Pre-allocated messages.
+        # Messages are written and read serialized (see node_common: the hot loop's Python time
+        # was mostly message objects); the layouts are fixed once here.
         self.codec = StateCodec.for_plant_kind(self.kind, int(self.plant.state_dim))
-        self.state_msg = self.codec.new_message()
-        self.reward_msg = JointState()
-        self.reward_msg.name = ['reward', 'terminated']
-        self.clock_msg = Clock()
+        self.reward_packer = JointStatePacker(['reward', 'terminated'], 2)
         self.cmd_codec = command_codec(PLANT_COMMAND_TYPES[self.kind], self.action_dim)
         self.command_type = self.cmd_codec.type_name
 
@@ -116,7 +117,7 @@ class SimNode(Node):
         self.reward_pub = self.create_publisher(JointState, '~/reward', STREAM_QOS)
         self.clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
         self.command_sub = self.create_subscription(self.cmd_codec.msg_class, '~/command', self._on_command,
-                                                    STREAM_QOS)
+                                                    STREAM_QOS, raw=True)
         self.reset_srv = self.create_service(Trigger, '~/reset', self._on_reset)
         self.latest = None          # real time: (stamp_ns, action list) of the newest command
         self.timer = None
@@ -132,18 +133,11 @@ class SimNode(Node):
     def _advance(self) -> None:
         self.t_ns += self.dt_ns
         self.sec, self.nsec = divmod(self.t_ns, 1_000_000_000)
-        clock = self.clock_msg.clock
-        clock.sec = self.sec
-        clock.nanosec = self.nsec
-        self.clock_pub.publish(self.clock_msg)
+        self.stamp = _STAMP.pack(self.sec, self.nsec)
+        self.clock_pub.publish(pack_clock(self.sec, self.nsec))
 
     def _publish_state(self, row) -> None:
-        msg = self.state_msg
-        stamp = msg.header.stamp
-        stamp.sec = self.sec
-        stamp.nanosec = self.nsec
-        self.codec.fill(msg, row)
-        self.state_pub.publish(msg)
+        self.state_pub.publish(self.codec.pack(self.sec, self.nsec, row))
 
     # -- reset --------------------------------------------------------------------------------
     def _on_reset(self, request, response):
@@ -162,21 +156,23 @@ class SimNode(Node):
         return response
 
     # -- stepping -----------------------------------------------------------------------------
-    def _on_command(self, msg) -> None:
-        stamp = msg.header.stamp
+    def _on_command(self, buf) -> None:
+        stamp, action, empty = self.cmd_codec.parse(buf)
         if self.mode == 'realtime':
-            action = self.cmd_codec.action(msg)
-            if action is None:
+            if action is None and not empty:
                 self._reject()
             else:
-                self.latest = (stamp.sec * 1_000_000_000 + stamp.nanosec, action)
+                sec, nsec = _STAMP.unpack(stamp)
+                self.latest = (sec * 1_000_000_000 + nsec, action)
             return
-        if not self.started or stamp.nanosec != self.nsec or stamp.sec != self.sec:
+        if not self.started or stamp != self.stamp:
             self.ignored += 1
             return
-        action = self.cmd_codec.action(msg)
         if action is None:
-            self._reject()
+            if empty:  # the mixer's safe command: a default message, no service / zero force
+                self.neutral_steps += 1
+            else:
+                self._reject()
             action = self.neutral
         self._step(action)
 
@@ -184,7 +180,7 @@ class SimNode(Node):
         if not self.started:
             return
         latest = self.latest
-        if latest is None or self.t_ns - latest[0] > self.stale_ns or latest[0] > self.t_ns:
+        if latest is None or latest[1] is None or self.t_ns - latest[0] > self.stale_ns or latest[0] > self.t_ns:
             self.neutral_steps += 1
             action = self.neutral
         else:
@@ -202,12 +198,7 @@ class SimNode(Node):
         self.steps += 1
         term = bool(terminated[0])
         self.terminated = term
-        reward = self.reward_msg
-        stamp = reward.header.stamp
-        stamp.sec = self.sec
-        stamp.nanosec = self.nsec
-        reward.position = array.array('d', (float(rewards[0]), 1.0 if term else 0.0))
-        self.reward_pub.publish(reward)
+        self.reward_pub.publish(self.reward_packer.pack(self.sec, self.nsec, (float(rewards[0]), 1.0 if term else 0.0)))
         self._advance()
         self._publish_state(states[0])
 

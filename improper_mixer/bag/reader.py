@@ -281,39 +281,71 @@ def _qos_list(value) -> List[Dict[str, Any]]:
     return list(value or [])
 
 
+def _file_summary(file: pathlib.Path):
+    """(schemas, channels, counts by channel id, start, end, metadata records) of one file.
+
+    Uses the MCAP summary of a finished file, else scans the records.
+    """
+    if is_finished(file):
+        try:
+            with open(file, 'rb') as stream:
+                reader = SeekingReader(stream)
+                summary = reader.get_summary()
+                if summary is not None and summary.statistics is not None:
+                    stats = summary.statistics
+                    return (summary.schemas, summary.channels,
+                            dict(stats.channel_message_counts), stats.message_start_time,
+                            stats.message_end_time, list(reader.iter_metadata()),
+                            stats.message_count)
+        except Exception:  # noqa: BLE001 - fall back to scanning
+            pass
+    schemas: Dict[int, Schema] = {}
+    channels: Dict[int, Channel] = {}
+    counts: Dict[int, int] = {}
+    metadata = []
+    start, end, total = None, None, 0
+    for record in RecordScanner(file):
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            channels[record.id] = record
+        elif isinstance(record, Message) and record.channel_id in channels:
+            counts[record.channel_id] = counts.get(record.channel_id, 0) + 1
+            total += 1
+            start = record.log_time if start is None else min(start, record.log_time)
+            end = record.log_time if end is None else max(end, record.log_time)
+        elif isinstance(record, Metadata):
+            metadata.append(record)
+    return schemas, channels, counts, start or 0, end or 0, metadata, total
+
+
 def _info_from_files(path: pathlib.Path, files: List[pathlib.Path]) -> BagInfo:
     topics: Dict[str, TopicInfo] = {}
     custom: Dict[str, str] = {}
     distro = ''
     start, end, count = None, None, 0
     for file in files:
-        schemas: Dict[int, Schema] = {}
-        channels: Dict[int, Channel] = {}
-        for record in RecordScanner(file):
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-                schema = schemas.get(record.schema_id)
-                topics.setdefault(record.topic, TopicInfo(
-                    record.topic, schema.name if schema else '', 0, record.message_encoding,
-                    _qos_list(record.metadata.get('offered_qos_profiles', '')),
-                    record.metadata.get('topic_type_hash', '')))
-            elif isinstance(record, Message) and record.channel_id in channels:
-                topics[channels[record.channel_id].topic].message_count += 1
-                count += 1
-                start = record.log_time if start is None else min(start, record.log_time)
-                end = record.log_time if end is None else max(end, record.log_time)
-            elif isinstance(record, Metadata):
-                if record.name == RUN_METADATA:
-                    custom.update(record.metadata)
-                elif record.name == ROSBAG2_METADATA:
-                    try:
-                        distro = yaml.safe_load(record.metadata['serialized_metadata'])[
-                            'ros_distro']
-                    except Exception:  # noqa: BLE001 - optional
-                        pass
-    return BagInfo(path, files, sum(f.stat().st_size for f in files), 'mcap', distro,
+        schemas, channels, counts, f_start, f_end, metadata, total = _file_summary(file)
+        for cid, channel in sorted(channels.items()):
+            schema = schemas.get(channel.schema_id)
+            info = topics.setdefault(channel.topic, TopicInfo(
+                channel.topic, schema.name if schema else '', 0, channel.message_encoding,
+                _qos_list(channel.metadata.get('offered_qos_profiles', '')),
+                channel.metadata.get('topic_type_hash', '')))
+            info.message_count += counts.get(cid, 0)
+        if total:
+            count += total
+            start = f_start if start is None else min(start, f_start)
+            end = f_end if end is None else max(end, f_end)
+        for record in metadata:
+            if record.name == RUN_METADATA:
+                custom.update(record.metadata)
+            elif record.name == ROSBAG2_METADATA:
+                try:
+                    distro = yaml.safe_load(record.metadata['serialized_metadata'])['ros_distro']
+                except Exception:  # noqa: BLE001 - optional
+                    pass
+    return BagInfo(path, files, sum(f.stat().st_size for f in files), 'mcap', distro or '',
                    start or 0, end or 0, count, list(topics.values()), custom,
                    all(is_finished(f) for f in files))
 

@@ -295,8 +295,12 @@ class Recorder(Node):
             if topic.type_name and not topic.added and topic.subscription:
                 self._add_topic(topic, [])
         self.writer.close()
-        self.get_logger().info(f'closed {self.writer.directory}: {self.writer.message_count} '
-                               f'messages on {len(self.writer.topics)} topics')
+        text = (f'closed {self.writer.directory}: {self.writer.message_count} messages on '
+                f'{len(self.writer.topics)} topics')
+        if self.context.ok():
+            self.get_logger().info(text)
+        else:  # after SIGINT the context is shut down and /rosout is gone
+            print(f'[recorder] {text}', file=sys.stderr)
 
     def destroy_node(self) -> None:
         self.close()

@@ -39,8 +39,8 @@ from .reader import (METADATA_FILE, ROSBAG2_METADATA, RUN_METADATA, RecordScanne
                      resolve_bag)
 
 __all__ = [
-    'BagWriter', 'reindex', 'message_definition', 'qos_to_dicts', 'metadata_document',
-    'DEFAULT_CHUNK_SIZE', 'RUN_METADATA', 'COMPRESSIONS',
+    'BagWriter', 'reindex', 'serialize', 'message_definition', 'qos_to_dicts',
+    'metadata_document', 'DEFAULT_CHUNK_SIZE', 'RUN_METADATA', 'COMPRESSIONS',
 ]
 
 DEFAULT_CHUNK_SIZE = 1024 * 1024
@@ -133,6 +133,86 @@ def message_definition(type_name: str) -> str:
         return out
 
     return expand(pkg, typ, 0)
+
+
+# ---------------------------------------------------------------------------- serialization
+_CDR_SIZES = {'boolean': 1, 'octet': 1, 'char': 1, 'int8': 1, 'uint8': 1, 'int16': 2,
+              'uint16': 2, 'int32': 4, 'uint32': 4, 'float': 4, 'int64': 8, 'uint64': 8,
+              'double': 8}
+
+
+def _align(pos: int, size: int, pads: list) -> int:
+    aligned = -(-pos // size) * size
+    if aligned > pos:
+        pads.append((pos, aligned))
+    return aligned
+
+
+def _cdr_end(value, slot, pos: int, pads: list) -> int:
+    """Offset after ``value`` (rosidl type ``slot``) serialized at ``pos`` in XCDR1."""
+    from rosidl_parser import definition as d
+    if isinstance(slot, d.BasicType):
+        size = _CDR_SIZES[slot.typename]  # KeyError (long double) -> the caller falls back
+        return _align(pos, size, pads) + size
+    if isinstance(slot, d.AbstractString) and not isinstance(slot, d.AbstractWString):
+        return _align(pos, 4, pads) + 4 + len(value.encode()) + 1
+    if isinstance(slot, d.NamespacedType):
+        return _cdr_struct_end(value, pos, pads)
+    if isinstance(slot, d.Array):
+        for item in value:
+            pos = _cdr_end(item, slot.value_type, pos, pads)
+        return pos
+    if isinstance(slot, d.AbstractSequence):
+        pos = _align(pos, 4, pads) + 4
+        if isinstance(slot.value_type, d.BasicType) and len(value):
+            size = _CDR_SIZES[slot.value_type.typename]
+            return _align(pos, size, pads) + size * len(value)
+        for item in value:
+            pos = _cdr_end(item, slot.value_type, pos, pads)
+        return pos
+    raise KeyError(type(slot).__name__)
+
+
+def _cdr_struct_end(msg, pos: int, pads: list) -> int:
+    fields = list(msg.get_fields_and_field_types())
+    if not fields:  # an empty message carries one placeholder byte
+        return pos + 1
+    for name, slot in zip(fields, type(msg).SLOT_TYPES):
+        pos = _cdr_end(getattr(msg, name), slot, pos, pads)
+    return pos
+
+
+def serialize(msg) -> bytes:
+    """CDR bytes of a message exactly as they travel on the wire.
+
+    ``rclpy.serialization.serialize_message`` returns a buffer of the middleware's *estimated*
+    size whose alignment padding is uninitialised memory: for a JointState whose last
+    sequences are empty it ends with a few bytes of garbage. rclpy and mcap_ros2 ignore them,
+    rosbags rejects the message (``CDR message size mismatch``), and equal messages give
+    different bytes. This computes the exact XCDR1 layout, cuts the buffer at its end and zeroes
+    the padding (what the middleware sends); the result is kept only if it deserializes to an
+    equal message, else (wstring, long double, NaN fields) the buffer is returned as is.
+    """
+    from rclpy.serialization import deserialize_message, serialize_message
+    data = serialize_message(msg)
+    pads: list = []
+    try:
+        exact = 4 + _cdr_struct_end(msg, 0, pads)
+    except (KeyError, AttributeError, TypeError):
+        return data
+    if exact > len(data):
+        return data
+    out = bytearray(data[:exact])
+    out[2:4] = b'\x00\x00'  # encapsulation options
+    for begin, end in pads:
+        out[4 + begin:4 + end] = bytes(end - begin)
+    out = bytes(out)
+    try:
+        if deserialize_message(out, type(msg)) == msg:
+            return out
+    except Exception:  # noqa: BLE001 - wrong layout: keep the middleware's buffer
+        pass
+    return data
 
 
 # --------------------------------------------------------------------------------------- QoS
@@ -362,6 +442,7 @@ class BagWriter:
         self._end = None
         self._closed = False
         self._last_sync = time.monotonic()
+        self._sink.wrote = False  # header and run metadata only, no message yet
         self._write_metadata()
 
     # ---------------------------------------------------------------- topics and messages
@@ -448,6 +529,11 @@ class BagWriter:
                 self.durable_message_count = self.message_count
             if time.monotonic() - self._last_sync >= self.sync_interval:
                 self.sync()
+
+    def write_message(self, topic: str, msg, log_time_ns: int,
+                      publish_time_ns: Optional[int] = None) -> None:
+        """Serialize an rclpy message with :func:`serialize` and :meth:`write` it."""
+        self.write(topic, serialize(msg), log_time_ns, publish_time_ns)
 
     # ------------------------------------------------------------------------- durability
     def sync(self) -> None:

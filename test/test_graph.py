@@ -1,0 +1,181 @@
+"""A real scenario graph (separate processes, isolated domain) observed from outside.
+
+One run of queues-lqf through ``improper-mixer-run`` while a probe node records every controller's
+command, the mixer's selections and the forwarded commands: the topic names and types on the
+graph, who publishes them, that every forwarded command is the selected controller's command for
+that tick, that the selection frequencies follow softmax(theta), and that every process exits 0.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip('rclpy')
+
+from rclpy.experimental import EventsExecutor  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+
+from improper_mixer import scenarios  # noqa: E402
+from improper_mixer.policy import softmax  # noqa: E402
+
+# The probe keeps every sample of the run (a keep_last 100 reader that falls behind drops the oldest).
+PROBE_QOS = QoSProfile(depth=20000, reliability=ReliabilityPolicy.RELIABLE)
+
+SCENARIO = 'queues-lqf'
+NS = '/queues_lqf'
+ITERATIONS = 4
+EPISODES = 10
+
+
+def _stamp(msg):
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+@pytest.fixture(scope='module')
+def graph_run(tmp_path_factory):
+    """Run the graph once for the module; the probe records what it sees."""
+    from conftest import _DOMAINS, ROOT  # a fresh domain, as the ros_domain fixture gives
+    domain = 1 + (next(_DOMAINS) - 1) % 100
+    exe = ROOT / 'install' / 'improper_mixer' / 'lib' / 'improper_mixer' / 'improper-mixer-run'
+    if not exe.exists():
+        pytest.fail(f'{exe} is missing: run scripts/setup.sh (colcon build) first')
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    out = tmp_path_factory.mktemp('graph')
+    sc = scenarios.load_scenario(SCENARIO)
+    names = sc.controller_names
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = rclpy.create_node('probe', namespace=NS, context=ctx)
+    seen = {'commands': {n: {} for n in names}, 'selected': {}, 'forwarded': {}, 'states': []}
+    for i, n in enumerate(names):
+        node.create_subscription(JointState, f'{n}/command',
+                                 lambda m, n=n: seen['commands'][n].__setitem__(_stamp(m), tuple(m.position)),
+                                 PROBE_QOS)
+    node.create_subscription(JointState, 'mixer/selected',
+                             lambda m: seen['selected'].__setitem__(_stamp(m), (m.name[0], int(m.position[0]))),
+                             PROBE_QOS)
+    node.create_subscription(JointState, 'plant/command',
+                             lambda m: seen['forwarded'].setdefault(_stamp(m), []).append(tuple(m.position)),
+                             PROBE_QOS)
+    node.create_subscription(JointState, 'plant/state', lambda m: seen['states'].append(_stamp(m)), PROBE_QOS)
+    ex = EventsExecutor(context=ctx)
+    ex.add_node(node)
+    cmd = [str(exe), SCENARIO, '--iterations', str(ITERATIONS), '--estimator', 'score',
+           '--episodes', str(EPISODES), '--learning-rate', '0.004', '--out', str(out), '--no-bag',
+           '--domain-id', str(domain), '--timeout', '120']
+    log = open(out / 'run.log', 'w+')
+    proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    graph = None
+    try:
+        deadline = time.monotonic() + 150
+        while proc.poll() is None and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.02)
+            if graph is None and len(seen['selected']) > 50:
+                # the graph as the rclpy graph API shows it while the run is going
+                graph = {
+                    'topics': dict((t, ty) for t, ty in node.get_topic_names_and_types()),
+                    'publishers': {t: sorted((i.node_namespace, i.node_name, i.topic_type)
+                                             for i in node.get_publishers_info_by_topic(t))
+                                   for t in [f'{NS}/plant/state', f'{NS}/plant/reward', f'{NS}/plant/command',
+                                             f'{NS}/mixer/selected', '/clock',
+                                             *[f'{NS}/{n}/command' for n in names]]},
+                    'subscribers': {t: sorted(i.node_name for i in node.get_subscriptions_info_by_topic(t))
+                                    for t in [f'{NS}/plant/state', f'{NS}/plant/command']},
+                    'services': dict(node.get_service_names_and_types()),
+                }
+        for _ in range(50):
+            ex.spin_once(timeout_sec=0.01)
+        if proc.poll() is None:
+            os.killpg(proc.pid, 2)
+            proc.wait(30)
+        log.seek(0)
+        text = log.read()
+        yield {'rc': proc.returncode, 'log': text, 'seen': seen, 'graph': graph, 'out': out, 'names': names,
+               'result': json.loads((out / 'result.json').read_text()) if (out / 'result.json').exists() else None}
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+        log.close()
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
+def test_run_succeeds_and_every_process_exits_zero(graph_run):
+    assert graph_run['rc'] == 0, graph_run['log']
+    r = graph_run['result']
+    assert r is not None and r['complete']
+    codes = r['settings']['exit_codes']
+    assert set(codes) == {'plant', 'mixer', *graph_run['names']}
+    assert all(c == 0 for c in codes.values()), codes  # the mixer by itself, the rest after SIGINT
+    assert r['iterations'] == ITERATIONS and r['ticks'] == ITERATIONS * EPISODES * 30
+    for key in ('controllers', 'final_probabilities', 'final_probabilities_std', 'c_bar', 'env_steps', 'seed',
+                'theta_history', 'probability_history', 'mean_returns', 'episodes'):
+        assert key in r
+
+
+def test_topic_names_types_and_publishers(graph_run):
+    g = graph_run['graph']
+    assert g is not None, 'the probe never saw the graph running'
+    cmd = 'sensor_msgs/msg/JointState'
+    expect = {f'{NS}/plant/state': 'sensor_msgs/msg/JointState', f'{NS}/plant/reward': 'sensor_msgs/msg/JointState',
+              f'{NS}/plant/command': cmd, f'{NS}/mixer/selected': 'sensor_msgs/msg/JointState',
+              f'{NS}/mixer/probabilities': 'std_msgs/msg/Float64MultiArray',
+              f'{NS}/mixer/progress': 'sensor_msgs/msg/JointState',
+              '/clock': 'rosgraph_msgs/msg/Clock', '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+              **{f'{NS}/{n}/command': cmd for n in graph_run['names']}}
+    for topic, ty in expect.items():
+        assert g['topics'].get(topic) == [ty], (topic, g['topics'].get(topic))
+    pubs = g['publishers']
+    assert pubs[f'{NS}/plant/state'] == [(NS, 'plant', 'sensor_msgs/msg/JointState')]
+    assert pubs[f'{NS}/plant/reward'] == [(NS, 'plant', 'sensor_msgs/msg/JointState')]
+    assert pubs['/clock'] == [(NS, 'plant', 'rosgraph_msgs/msg/Clock')]
+    assert pubs[f'{NS}/plant/command'] == [(NS, 'mixer', cmd)]
+    assert pubs[f'{NS}/mixer/selected'] == [(NS, 'mixer', 'sensor_msgs/msg/JointState')]
+    for n in graph_run['names']:
+        assert pubs[f'{NS}/{n}/command'] == [(NS, n, cmd)]
+    assert set(graph_run['names']) | {'mixer'} <= set(g['subscribers'][f'{NS}/plant/state'])
+    assert 'plant' in g['subscribers'][f'{NS}/plant/command']
+    assert g['services'].get(f'{NS}/plant/reset') == ['std_srvs/srv/Trigger']
+
+
+def test_every_forwarded_command_is_the_selected_controllers(graph_run):
+    seen, names = graph_run['seen'], graph_run['names']
+    forwarded, selected = seen['forwarded'], seen['selected']
+    assert len(forwarded) == ITERATIONS * EPISODES * 30
+    for stamp, cmds in forwarded.items():
+        assert len(cmds) == 1, f'tick {stamp} was forwarded {len(cmds)} times'
+        name, index = selected[stamp]
+        assert names[index] == name
+        assert cmds[0] == seen['commands'][name][stamp], f'tick {stamp}: not {name}\'s command'
+    # and the plant stepped exactly once per forwarded tick (one state per tick + one per reset)
+    assert len(seen['states']) == len(forwarded) + ITERATIONS * EPISODES
+
+
+def test_selection_frequencies_follow_softmax_theta(graph_run):
+    scipy_stats = pytest.importorskip('scipy.stats')
+    r, names = graph_run['result'], graph_run['names']
+    stamps = sorted(graph_run['seen']['selected'])
+    sel = np.array([graph_run['seen']['selected'][s][1] for s in stamps])
+    per_update = EPISODES * 30
+    assert len(sel) == ITERATIONS * per_update
+    stat, df = 0.0, 0
+    for k in range(ITERATIONS):
+        p = softmax(np.array(r['theta_history'][k]))
+        assert np.allclose(p, r['probability_history'][k])
+        observed = np.bincount(sel[k * per_update:(k + 1) * per_update], minlength=len(names))
+        expected = p * per_update
+        assert expected.min() > 5, 'the test needs probabilities away from 0'
+        stat += float(((observed - expected) ** 2 / expected).sum())
+        df += len(names) - 1
+    p_value = scipy_stats.chi2.sf(stat, df)
+    assert p_value > 1e-3, (stat, df, p_value)
+    # the learning moved theta, so this was not only a uniform-selection check
+    assert np.ptp(r['probability_history'][-1]) > 0.02
