@@ -1,6 +1,7 @@
 """Ticks per second of the scenario graph against a bare rclpy loop with the same hops.
 
-    python bench/ros_loop.py [--ticks 3000] [--scenario queues-equal] [--json] [--executor events|single]
+    python bench/ros_loop.py [--ticks 3000] [--repeat 3] [--scenario queues-equal] [--json]
+                             [--executor events|single] [--layouts processes,single] [--protocol]
 
 A tick of the scenario graph is: the plant publishes ``plant/state`` (+ ``/clock``), the two base
 controllers answer on ``<c>/command``, the mixer forwards the selected one to ``plant/command``,
@@ -19,7 +20,16 @@ The scenario graph's rate comes from the mixer's ``mixer/progress`` messages (on
 with the tick count): ticks between the first and the last update divided by the wall time
 between them, so process start-up and discovery are not counted. The bare loop times N ticks
 after a warm-up. Prints the figures and the ratios graph/bare (target >= 0.5); with ``--json``
-the last line is one JSON object with all of them.
+the last line is one JSON object with all of them. ``--protocol`` also times a bare loop that
+carries the protocol's other traffic (reward, /clock read by the controllers and the mixer, the
+state read by the mixer, mixer/selected) with no-op callbacks: graph / that figure is the cost of
+our nodes' Python alone.
+
+Executors (``--executor``, default: the nodes' default, the EventsExecutor): measured here, the
+rclpy SingleThreadedExecutor made the scenario graph about 2x slower with separate processes and
+about 7x slower in one process, so every node of the project uses
+``rclpy.experimental.EventsExecutor`` (driven by ``spin_once``: its ``spin()`` busy-waits in
+rclpy 7.1.6).
 """
 from __future__ import annotations
 

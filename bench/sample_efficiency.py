@@ -42,21 +42,22 @@ from improper_mixer.experiments import Experiment, _exact_values  # noqa: E402
 P0 = (0.9, 0.1)
 TOLERANCE = 0.01
 
-#: Estimator settings; the learning rates are the best medians of ``--tune`` (see LR_GRID).
+#: Estimator settings; the learning rates (TUNED) are the best medians of ``--tune`` over LR_GRID
+#: (10 seeds, full cap; measured on the project's machine).
 ESTIMATORS = {
     'paper': {'estimator': 'paper', 'runs': 10, 'rollouts': 10},
     'two-sided': {'estimator': 'two-sided', 'runs': 4, 'rollouts': 1},
     'score': {'estimator': 'score', 'episodes': 10},
 }
 TUNED = {
-    'chain-mdp': {'paper': 0.3, 'two-sided': 1.0, 'score': 1.0},
-    'queues-equal': {'paper': 3e-4, 'two-sided': 0.01, 'score': 0.003},
+    'chain-mdp': {'paper': 0.1, 'two-sided': 0.1, 'score': 0.1},
+    'queues-equal': {'paper': 1e-3, 'two-sided': 3e-3, 'score': 3e-3},
 }
 LR_GRID = {
-    'chain-mdp': {'paper': [0.03, 0.1, 0.3, 1.0], 'two-sided': [0.3, 1.0, 3.0, 10.0],
-                  'score': [0.3, 1.0, 3.0, 10.0]},
-    'queues-equal': {'paper': [1e-4, 3e-4, 1e-3, 3e-3], 'two-sided': [0.003, 0.01, 0.03, 0.1],
-                     'score': [1e-3, 3e-3, 0.01, 0.03]},
+    'chain-mdp': {'paper': [0.003, 0.01, 0.03, 0.1], 'two-sided': [0.1, 0.3, 1.0],
+                  'score': [0.03, 0.1, 0.3]},
+    'queues-equal': {'paper': [3e-5, 1e-4, 3e-4, 1e-3], 'two-sided': [0.001, 0.003, 0.01],
+                     'score': [0.001, 0.003, 0.01]},
 }
 #: Plant steps per seed a run may use before its unsettled seeds are censored (full, --quick).
 CAP = {'chain-mdp': (3_000_000, 600_000), 'queues-equal': (3_000_000, 600_000)}

@@ -24,6 +24,23 @@ The support of pi* (the controllers the paper's c-bar is taken over, Sec. 6):
 * chain-mdp, nonconcavity: {m : pi*_m > 1e-6} with pi* from :func:`improper_mixer.exact.best_mixture`
   (both controllers for the chain, K_2 for the non-concavity MDP).
 
+Defaults are the paper's settings (GradEst, learning rate 1e-4, #runs = #rollouts = 10,
+alpha = 1/sqrt(#runs), lt = 30, gamma = 0.9, theta_m = 1, 20 trials; cartpole: gradient rescaled
+to norm 10) as the scenario files hold them; ``chain-mdp`` has no file and uses the same numbers;
+``nonconcavity`` (Lemma C.1, not a simulation of the paper) defaults to the exact gradient; the
+exact gradient steps with learning rate 10. Default iterations (:data:`SPECS`): cartpole 2000,
+queues-equal / queues-unequal 1000, queues-lqf 6000, queues-nonstationary 3000 (the scenario's
+switches at episodes 100000 and 200000 are iterations 1000 and 2000 of the paper's 100-episode
+updates), path-graph 2000, chain-mdp 1000, nonconcavity 500: long enough to show where the paper's
+settings go (a few minutes each), which is not always where the paper says they go; the
+estimators and step sizes that do get there within a small budget are the ``--estimator score`` /
+``two-sided`` settings documented in the project's reports.
+
+``run_experiment(name, **overrides)`` is the CLI's engine and the ROS orchestrator's;
+``evaluate_mixture(name, probabilities, seed)`` gives an experiment's own figures (values, Table 1
+falls, Table 2 delays) for any mixture, e.g. the one a ROS graph learned. Scenario parameters can
+be overridden per node (``params={'plant': {...}}``, CLI ``--set plant.reward=alive``).
+
 Nothing here imports rclpy.
 """
 from __future__ import annotations
@@ -74,6 +91,7 @@ class ExperimentSpec:
     paper: dict = field(default_factory=dict)
     exact_learning_rate: float | None = None
     reference: tuple = ()  # extra controllers valued for comparison (not mixed)
+    defaults: dict = field(default_factory=dict)  # learner settings of a finite MDP (no scenario file)
 
 
 SPECS = {
@@ -118,13 +136,13 @@ SPECS = {
     'chain-mdp': ExperimentSpec(
         'chain-mdp', 'finite', 1000, None,
         '10-state chain, K_1 hesitates at s_5, K_2 at s_6; (K_1 + K_2)/2 optimal (Sec. 6.3, Fig. 6)',
-        {'final_probabilities': [0.5, 0.5], 'values_closed_form_paper': 'see result.paper_chain_values'},
+        {'final_probabilities': [0.5, 0.5], 'note': "closed forms: see the result's paper_chain_values"},
         exact_learning_rate=10.0),
     'nonconcavity': ExperimentSpec(
         'nonconcavity', 'finite', 500, None,
         'Lemma C.1 MDP: V is non-concave in the mixture; K_2 (corner) optimal (Appendix C)',
         {'values': 'V(K_1) = gamma r/16, V(K_2) = 9 gamma r/16, V((K_1+K_2)/2) = gamma r/4'},
-        exact_learning_rate=10.0),
+        exact_learning_rate=10.0, defaults={'estimator': 'exact'}),
 }
 EXPERIMENTS = tuple(SPECS)
 
@@ -226,6 +244,7 @@ class Experiment:
             settings = {k: scenarios.MIXER_DEFAULTS[k] for k in
                         ('estimator', 'learning_rate', 'runs', 'rollouts', 'alpha', 'rescale', 'episodes',
                          'gamma', 'episode_length', 'dwell_ticks', 'seed', 'theta0')}
+            settings.update(self.spec.defaults)
             gamma = float(overrides.get('gamma', settings['gamma']))
             if name == 'chain-mdp':
                 self.mdp = finite_mdps.chain_mdp(gamma)
@@ -457,16 +476,26 @@ def _grid(exp: Experiment, episodes, seed, points=41, episode_index=0):
 
 
 def _figures(exp: Experiment, learned, seed, eval_episodes, grid_points=41, falls_trials=100,
-             falls_horizon=500, delay_kw=None):
-    """The experiment's own figures for a mixture ``learned`` (M,). Returns (dict, plant steps)."""
+             falls_horizon=500, delay_kw=None, per_trial=None):
+    """The experiment's own figures for a mixture ``learned`` (M,). Returns (dict, plant steps).
+
+    ``per_trial`` (L, M), each trial's final mixture: their values are averaged too (the value of
+    the mean mixture can hide trials that went elsewhere).
+    """
     learned = np.asarray(learned, dtype=np.float64)
     fig = {}
     steps = 0
     phases = exp.phases()
     last_start, last_rates = phases[-1]
     rows, s = _value_rows(exp, learned, eval_episodes, seed, episode_index=last_start)
-    fig['values'] = rows
     steps += s
+    if per_trial is not None and len(per_trial) > 1:
+        v, _, s = exp.values(per_trial, eval_episodes, seed, episode_index=last_start)
+        steps += s
+        rows['learned, per trial'] = {'value': float(v.mean()), 'se': float(v.std(ddof=1) / math.sqrt(len(v))),
+                                      'values': v, 'note': 'mean over trials of the value of each trial\'s '
+                                      'final mixture; se = spread over trials / sqrt(trials)'}
+    fig['values'] = rows
     if exp.spec.kind == 'finite':
         fig['v_star'] = exp.v_star
         fig['pi_star'] = exp.pi_star
@@ -612,7 +641,8 @@ def run_experiment(name: str, *, trials: int = 20, iterations: int | None = None
     learned = final.mean(axis=0)
 
     seed = exp.seed
-    fig, eval_steps = _figures(exp, learned, seed, eval_episodes, grid_points, falls_trials, falls_horizon)
+    fig, eval_steps = _figures(exp, learned, seed, eval_episodes, grid_points, falls_trials, falls_horizon,
+                               per_trial=final)
     result = {
         'experiment': name, 'description': exp.spec.description, 'controllers': exp.names,
         'seed': seed, 'trials': trials, 'iterations': iterations, 'settings': exp.learner_settings(),
@@ -694,7 +724,7 @@ def _plot(exp: Experiment, result, probs, mean_returns, out, switches):
                                  f'{exp.name}: support {result["support"]}', switches),
              plotting.plot_learning(out / 'learning.png', its, mean, std, exp.names, result['c_bar_t'],
                                     result['c_bar'], title, switches, optimum)]
-    refs = {f'{k}': v['value'] for k, v in result['values'].items() if k != 'learned'}
+    refs = {f'{k}': v['value'] for k, v in result['values'].items() if not k.startswith('learned')}
     if exp.spec.kind == 'finite':
         refs['V*'] = result['v_star']
         files.append(plotting.plot_values(out / 'values.png', its, result['value_mean'], result['value_std'],
@@ -730,7 +760,9 @@ def _parser():
         prog='improper-mixer-experiment',
         description='Offline reproduction of the paper\'s simulations, all trials in one numpy batch. '
                     'Defaults are the paper\'s (GradEst, lr 1e-4, #runs=10, #rollouts=10, lt=30, '
-                    'gamma=0.9, 20 trials) as written in config/<NAME>.yaml. Default iterations: '
+                    'gamma=0.9, 20 trials) as written in config/<NAME>.yaml (chain-mdp: the same without a '
+                    'file; nonconcavity: the exact gradient; the exact gradient steps with lr 10). '
+                    'Default iterations: '
                     + ', '.join(f'{n} {s.iterations}' for n, s in SPECS.items()) + '.')
     p.add_argument('name', metavar='NAME', choices=EXPERIMENTS, help='one of: ' + ', '.join(EXPERIMENTS))
     p.add_argument('--trials', type=int, default=20, help='independent trials (default 20, the paper)')

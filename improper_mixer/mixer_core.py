@@ -117,6 +117,21 @@ class MixerConfig:
                 raise ValueError(f'parameter {key!r} must be {bound}, got {v}')
             return v
 
+        def finite(key, default):
+            try:
+                v = float(p.get(key, default))
+            except (TypeError, ValueError):
+                v = math.nan
+            if not math.isfinite(v):
+                raise ValueError(f'parameter {key!r} must be a finite number, got {p.get(key)!r}')
+            return v
+
+        def command_limit():
+            v = finite('command_limit', 0.0)
+            if v < 0:
+                raise ValueError(f"parameter 'command_limit' must be > 0 (0 means no limit), got {v}")
+            return v or math.inf
+
         gamma = float(p.get('gamma', 0.9))
         if not (0.0 < gamma < 1.0):
             raise ValueError(f"parameter 'gamma' must lie in (0, 1), got {gamma}")
@@ -137,19 +152,17 @@ class MixerConfig:
             rescale=positive('rescale', allow_zero=True), episodes=positive('episodes', int),
             gamma=gamma, episode_length=positive('episode_length', int),
             dwell_ticks=positive('dwell_ticks', int), seed=seed,
-            iterations=positive('iterations', int, allow_zero=True), theta0=float(p.get('theta0', 1.0)),
+            iterations=positive('iterations', int, allow_zero=True), theta0=finite('theta0', 1.0),
             result_path=str(p.get('result_path', '')), checkpoint_path=str(p.get('checkpoint_path', '')),
             resume=bool(p.get('resume', False)),
             reset_timeout=positive('reset_timeout'), reset_retries=positive('reset_retries', int, allow_zero=True),
-            command_limit=float(p.get('command_limit', 0.0)) or math.inf,
+            command_limit=command_limit(),
             lock_topic=str(p.get('lock_topic', '')),
             lock_timeout=positive('lock_timeout', allow_zero=True) if 'lock_timeout' in p else 0.0,
             plant_timeout=positive('plant_timeout') if 'plant_timeout' in p else 5.0,
         )
         if cfg.resume and not cfg.checkpoint_path:
             raise ValueError("parameter 'resume' is true but 'checkpoint_path' is empty")
-        if cfg.command_limit <= 0:
-            raise ValueError(f"parameter 'command_limit' must be > 0 (0 means no limit), got {cfg.command_limit}")
         return cfg
 
     def learner_params(self) -> dict:
@@ -169,7 +182,11 @@ def command_values(msg) -> list:
             if isinstance(v, float):
                 values.append(v)
             elif isinstance(v, (list, tuple, np.ndarray)) or type(v).__name__ == 'array':
-                values.extend(float(x) for x in v if isinstance(x, (float, int, np.floating)))
+                for x in v:
+                    if isinstance(x, (float, int, np.floating, np.integer)) and not isinstance(x, bool):
+                        values.append(float(x))
+                    elif hasattr(x, '__slots__'):  # a sequence of messages (PoseArray.poses, ...)
+                        stack.append(x)
             elif hasattr(v, '__slots__') and name != '_header':
                 stack.append(v)
     return values
@@ -216,6 +233,7 @@ class EpisodePlayer:
         self.available = np.ones((self.T, self.m), dtype=bool)
         self.done = False
         self.terminated = False
+        self._drawn = None
 
     def select(self, available=None) -> int:
         """The controller for this tick; ``available`` masks controllers with no fresh command.
@@ -226,11 +244,23 @@ class EpisodePlayer:
         controllers. Returns -1 when none is available (the node then sends its safe command).
         """
         self.u = float(self.stream.draw(1)[0])
+        self._drawn = None
         return self._choose(available, (self.t % self.dwell == 0) or self.current < 0)
 
     def reselect(self, available) -> int:
-        """Redraw this tick's controller among ``available`` (its pick turned out unusable),
-        reusing the tick's uniform so the stream stays aligned."""
+        """Redraw this tick's controller among ``available`` (its pick turned out unusable).
+
+        No new uniform is drawn (the stream stays aligned with the offline blocks). If this
+        tick's pick was itself a fresh draw from the interval [lo, hi) of the CDF, the redraw uses
+        (u - lo) / (hi - lo): given that pick, that is again uniform on [0, 1), so the redraw
+        follows softmax renormalised over ``available`` exactly (reusing u as it is would tie the
+        redraw to the CDF neighbour of the unusable controller).
+        """
+        if self._drawn is not None:
+            lo, hi = self._drawn
+            if hi > lo:
+                self.u = min(max((self.u - lo) / (hi - lo), 0.0), math.nextafter(1.0, 0.0))
+        self._drawn = None
         return self._choose(available, True)
 
     def _choose(self, available, due: bool) -> int:
@@ -250,6 +280,11 @@ class EpisodePlayer:
                 cdf = cumulative(q / q.sum())
             self.current = int(sample_index(cdf, u))
             self.sampled[t] = True
+            # the CDF interval the draw came from (the last index with positive probability owns
+            # everything up to 1, see sample_index)
+            lo = float(cdf[self.current - 1]) if self.current > 0 else 0.0
+            hi = float(cdf[self.current]) if u < cdf[self.current] else 1.0
+            self._drawn = (lo, hi)
         self.selections[t] = self.current
         return self.current
 

@@ -37,9 +37,12 @@ import time
 
 import numpy as np
 import rclpy
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
+from rclpy.exceptions import (InvalidParameterTypeException, ParameterException,
+                               ParameterUninitializedException)
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.task import Future
@@ -51,6 +54,12 @@ from .mixer_core import EpisodePlayer, MixerConfig, command_is_valid
 from .ros_types import message_class
 from .ros_util import LATCHED_QOS, STREAM_QOS, fail, set_stamp, spin, stamp_ns
 from .scenarios import MIXER_DEFAULTS, learner_from_params
+
+# Lockstep: a forwarded command whose reward has not come after this long is published again
+# (idempotent: the plant steps only on a command for its current state, and ignores a repeat).
+# Covers a command lost to discovery at start-up, when the plant's reader had not yet matched the
+# mixer's writer (a recorder or probe on the topic makes the writer look matched already).
+RESEND_S = 1.0
 
 EXTRA_DEFAULTS = {'command_limit': 0.0, 'lock_topic': '', 'lock_timeout': 0.0, 'plant_timeout': 5.0,
                   'executor': 'events'}
@@ -87,12 +96,12 @@ class MixerNode(Node):
         cfg = self.cfg
         self.names = cfg.controllers
         self.m = len(self.names)
-        self.command_cls = message_class(cfg.command_type)
+        self.command_cls = _typed('command_type', cfg.command_type)
         self.stamped = hasattr(self.command_cls(), 'header')
         if cfg.mode == 'lockstep' and not self.stamped:
             raise ValueError(f"parameter 'mode' is lockstep but command_type {cfg.command_type} has no "
                              "header to match ticks by stamp; use mode: realtime")
-        state_cls = message_class(cfg.state_type)
+        state_cls = _typed('state_type', cfg.state_type)
         self.learner = learner_from_params(self.m, cfg.learner_params())
         self.player = EpisodePlayer(self.m, cfg.episode_length, cfg.gamma, cfg.seed, cfg.dwell_ticks)
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -110,6 +119,7 @@ class MixerNode(Node):
         self.last_rx = [None] * self.m      # steady ns of the last valid command
         self.last_rx_node = [None] * self.m  # node-clock ns (realtime freshness)
         self.latest = [None] * self.m       # (stamp_ns, msg or None if rejected)
+        self.reject_reason = [''] * self.m  # why its latest command was rejected ('' if it was not)
         self.dead = np.zeros(self.m, dtype=bool)
         self.safe_commands = 0
         self.exit_code = 0
@@ -131,7 +141,7 @@ class MixerNode(Node):
             self._selected_msgs.append(msg)
 
         # subscriptions
-        self.create_subscription(state_cls, cfg.state_topic, self._on_state, STREAM_QOS)
+        self.sub_state = self.create_subscription(state_cls, cfg.state_topic, self._on_state, STREAM_QOS)
         self.create_subscription(JointState, cfg.reward_topic, self._on_reward, STREAM_QOS)
         for i, inp in enumerate(cfg.inputs):
             self.create_subscription(self.command_cls, inp.topic, lambda msg, i=i: self._on_command(i, msg), STREAM_QOS)
@@ -155,6 +165,14 @@ class MixerNode(Node):
         self.reset_future = None
         self.reset_t0 = 0
         self.last_plant_rx = None
+        self.last_state_stamp = -1
+        self.answered_stamp = -1   # the newest state stamp a command (forwarded or safe) was sent for
+        self.sent_cmd = None       # the command of this tick, its steady send time and resend count
+        self.sent_t0 = 0
+        self.resends = 0
+        self.reset_failure = ''
+        self._graph_polls = 0
+        self._ready_polls = 0
         self.reward_acc = 0.0
         self.reward_term = False
         self.create_timer(0.02, self._watchdog, clock=self.steady)
@@ -172,41 +190,75 @@ class MixerNode(Node):
         values = {}
         for key, default in {**MIXER_DEFAULTS, **EXTRA_DEFAULTS}.items():
             if key == 'controllers':
-                self.declare_parameter(key, Parameter.Type.STRING_ARRAY)
                 try:
+                    self.declare_parameter(key, Parameter.Type.STRING_ARRAY)
                     values[key] = list(self.get_parameter(key).value or [])
                 except ParameterUninitializedException:
                     values[key] = []
+                except InvalidParameterTypeException as exc:
+                    raise ValueError("parameter 'controllers' must be a list of controller names (strings): "
+                                     f'{exc}') from None
                 continue
-            try:
-                values[key] = self.declare_parameter(key, default).value
-            except InvalidParameterTypeException as exc:
-                raise ValueError(f'parameter {key!r} has the wrong type: {exc}') from None
+            values[key] = self._declare(key, default)
+        declared = set()
         for n in values['controllers']:
-            values[f'inputs.{n}.topic'] = self.declare_parameter(f'inputs.{n}.topic', f'{n}/command').value
-            values[f'inputs.{n}.timeout'] = self.declare_parameter(f'inputs.{n}.timeout', 0.5).value
+            if n in declared or not n:  # MixerConfig names the duplicate / empty entry
+                continue
+            declared.add(n)
+            values[f'inputs.{n}.topic'] = self._declare(f'inputs.{n}.topic', f'{n}/command')
+            values[f'inputs.{n}.timeout'] = self._declare(f'inputs.{n}.timeout', 0.5)
         self.executor_kind = values.pop('executor')
         return values
 
+    def _declare(self, key, default):
+        """Declare one parameter. A double also takes an integer (``timeout: 1``), as the sim
+        nodes do; anything else of the wrong type is refused naming the parameter."""
+        if isinstance(default, float):
+            value = self.declare_parameter(key, default, ParameterDescriptor(dynamic_typing=True)).value
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f'parameter {key!r} must be a number, got {value!r}')
+            return float(value)
+        try:
+            return self.declare_parameter(key, default).value
+        except InvalidParameterTypeException as exc:
+            raise ValueError(f'parameter {key!r} has the wrong type: {exc}') from None
+
     # -- graph wiring checks ---------------------------------------------------------------------
     def _graph_ready(self) -> bool:
-        """All inputs have a publisher of the configured type and the reset service is up."""
+        """All inputs have a publisher of the configured type and the reset service is up.
+
+        A publisher of another type on an input topic is a wiring error: the node stops with exit
+        code 2 (as for a bad parameter) before sending anything."""
+        missing = []
         for inp in self.cfg.inputs:
             topic = self.resolve_topic_name(inp.topic)
             infos = self.get_publishers_info_by_topic(topic)
-            if not infos:
-                return False
             for info in infos:
                 if info.topic_type != self.cfg.command_type:
-                    self._fatal(f"input {inp.name!r} topic {topic} carries {info.topic_type}, but "
-                                f"parameter 'command_type' is {self.cfg.command_type}")
+                    who = f"{info.node_namespace.rstrip('/')}/{info.node_name}"
+                    self._fatal(f"parameter 'command_type' is {self.cfg.command_type}, but the topic {topic} of "
+                                f'input {inp.name!r} is published as {info.topic_type} by {who}; the input '
+                                'topics must carry command_type', code=2)
                     return False
+            if not infos:
+                missing.append(f'a publisher on {topic}')
         if self.reset_client is not None and not self.reset_client.service_is_ready():
-            return False
-        return True
+            missing.append(f'the service {self.reset_client.srv_name}')
+        if self.cfg.mode == 'lockstep':
+            # the plant's ends of the loop too: otherwise the first state or command can be lost
+            # to discovery and the loop never starts
+            if not self.sub_state.get_publisher_count():  # matched, not only on the graph
+                missing.append(f'a publisher on {self.sub_state.topic_name}')
+            if not self.pub_cmd.get_subscription_count():
+                missing.append(f'a subscriber on {self.pub_cmd.topic_name}')
+        self._missing = missing
+        return not missing
 
     # -- episode flow ----------------------------------------------------------------------------
     def _start_episode(self):
+        if self.cfg.iterations and self.learner.iteration >= self.cfg.iterations:
+            self._finish()  # resumed from a checkpoint of the last update
+            return
         if self.plan is None:
             self.plan = self.learner.ask()
         self.player.begin(self.plan)
@@ -217,6 +269,7 @@ class MixerNode(Node):
         self.pending_state = None
         if self.reset_client is None:
             self.phase = 'running'
+            self.last_plant_rx = self.steady.now().nanoseconds  # plant_timeout runs from here
             return
         self.phase = 'resetting'
         self.reset_attempts = 0
@@ -237,10 +290,12 @@ class MixerNode(Node):
             self.get_logger().warn(f'reset call failed: {exc}')
             return self._retry_reset()
         if not resp.success:
+            self.reset_failure = f'refused: {resp.message!r}'
             self.get_logger().warn(f'plant refused the reset: {resp.message!r}')
             return self._retry_reset()
         fields = dict(kv.split('=', 1) for kv in resp.message.split() if '=' in kv)
         self.start_stamp = int(fields.get('stamp_ns', -1))
+        self.last_plant_rx = self.steady.now().nanoseconds
         self.phase = 'running'
         if self.pending_state is not None and self.pending_state >= self.start_stamp:
             s, self.pending_state = self.pending_state, None
@@ -248,21 +303,23 @@ class MixerNode(Node):
 
     def _retry_reset(self):
         if self.reset_attempts > self.cfg.reset_retries:
-            self._fatal(f'the reset service {self.cfg.reset_service} failed {self.reset_attempts} times; stopping')
+            self._fatal(f'the reset service {self.reset_client.srv_name} failed {self.reset_attempts} times '
+                        f'(reset_retries={self.cfg.reset_retries}, reset_timeout={self.cfg.reset_timeout} s; '
+                        f'last: {self.reset_failure}); stopping, nothing more is forwarded')
             return
         self._call_reset()
 
     def _on_state(self, msg):
         s = stamp_ns(msg.header.stamp) if hasattr(msg, 'header') else 0
         self.last_plant_rx = self.steady.now().nanoseconds
+        self.last_state_stamp = max(self.last_state_stamp, s)
         if self.cfg.mode != 'lockstep':
             return
         if self.phase == 'resetting':
             self.pending_state = s
             return
-        if self.phase == 'locked':
-            self._send_safe(s)
-            return
+        if self.phase in ('locked', 'stalled'):
+            return  # the watchdog answers it with the safe command (paced)
         if self.phase != 'running' or s < self.start_stamp or s <= self.tick_stamp:
             return
         if self.awaiting_reward:  # the next state overtook this tick's reward: wait for it
@@ -279,7 +336,7 @@ class MixerNode(Node):
 
     def _after_selection(self):
         if self.selected < 0:
-            self._send_safe(self.tick_stamp)
+            self._stall()
             return
         sel = self._selected_msgs[self.selected]
         set_stamp(sel.header.stamp, self.tick_stamp)
@@ -297,6 +354,8 @@ class MixerNode(Node):
             self._mask_and_redraw(i)
             return
         self.pub_cmd.publish(latest[1])
+        self.answered_stamp = max(self.answered_stamp, self.tick_stamp)
+        self._sent(latest[1])
         self.forwarded = True
         self.awaiting_reward = True
         self.selection_counts[i] += 1
@@ -310,32 +369,53 @@ class MixerNode(Node):
         self.selected = self.player.reselect(avail)
         self._after_selection()
 
+    def _stall(self):
+        """No controller can answer this tick: the safe command for it and for every state after
+        it, learning paused; the first valid command replays the interrupted episode."""
+        dead = [n for n, d in zip(self.names, self.dead) if d]
+        self.get_logger().error(f'no controller is live (masked: {dead}, rejected this tick: '
+                                f'{[n for n, r in zip(self.names, self.reject_reason) if r]}): sending the '
+                                'safe command, learning paused until one is back')
+        self.phase = 'stalled'
+        self._send_safe(self.tick_stamp)
+
     def _send_safe(self, s):
         msg = self.command_cls()
         if self.stamped:
             set_stamp(msg.header.stamp, s)
         self.pub_cmd.publish(msg)
+        self.answered_stamp = max(self.answered_stamp, s)
         self.safe_commands += 1
         if self.phase == 'running':
+            self._sent(msg)
             self.forwarded = True
             self.awaiting_reward = True
+
+    def _sent(self, msg):
+        self.sent_cmd, self.sent_t0, self.resends = msg, self.steady.now().nanoseconds, 0
 
     def _on_command(self, i, msg):
         s = stamp_ns(msg.header.stamp) if self.stamped else 0
         ok, reason = command_is_valid(msg, self.cfg.command_limit)
         if not ok:
             self.rejected[i] += 1
+            self.reject_reason[i] = reason
             self.get_logger().warn(f'rejected a command of {self.names[i]!r}: {reason}',
                                    throttle_duration_sec=1.0)
             self.latest[i] = (s, None)
         else:
             self.latest[i] = (s, msg)
+            self.reject_reason[i] = ''
             self.received[i] += 1
             self.last_rx[i] = self.steady.now().nanoseconds
             self.last_rx_node[i] = self.get_clock().now().nanoseconds
             if self.dead[i]:
                 self.get_logger().info(f'controller {self.names[i]!r} is back')
             self.dead[i] = False
+            if self.phase == 'stalled':
+                self.get_logger().info(f'controller {self.names[i]!r} is live again: replaying the interrupted episode')
+                self._start_episode()
+                return
         if self.phase == 'running' and i == self.selected and self.cfg.mode == 'lockstep':
             self._try_forward()
 
@@ -372,7 +452,9 @@ class MixerNode(Node):
                 self._end_episode()
                 return
         now = self.get_clock().now().nanoseconds
+        # fresh, and its latest command was not rejected (an older valid one is never used instead)
         avail = np.array([t is not None and (now - t) <= self.cfg.inputs[i].timeout * 1e9
+                          and self.latest[i] is not None and self.latest[i][1] is not None
                           for i, t in enumerate(self.last_rx_node)])
         self.selected = self.player.select(avail)
         if self.selected < 0:
@@ -405,29 +487,42 @@ class MixerNode(Node):
     def _watchdog(self):
         now = self.steady.now().nanoseconds
         if self.phase == 'waiting':
-            self._graph_polls = getattr(self, '_graph_polls', 0) + 1
-            if self._graph_polls % 10 == 0 and self._graph_ready():  # every 0.2 s
+            self._graph_polls += 1
+            if self._graph_polls % 10 == 0:  # every 0.2 s
+                self._ready_polls = self._ready_polls + 1 if self._graph_ready() else 0
+            if self._ready_polls >= 2:  # ready on two polls in a row: discovery has settled
                 self.get_logger().info('graph is up: starting to learn')
                 self._start_episode()
+                self._check_lock(now)  # a dead-man lock holds from the start: before the reset answers
+            elif self._graph_polls % 250 == 0:  # every 5 s
+                self.get_logger().info(f'waiting for {", ".join(getattr(self, "_missing", []))}')
             return
-        lock_silent = (self.cfg.lock_timeout > 0 and
-                       (self.last_lock_rx is None or now - self.last_lock_rx > self.cfg.lock_timeout * 1e9))
-        if (self.locked or lock_silent) and self.phase in ('running', 'resetting'):
-            self.get_logger().warn('locked: sending the safe command, learning paused')
-            self.phase = 'locked'
-            self._send_safe(self.tick_stamp if self.tick_stamp >= 0 else 0)
+        if self._check_lock(now):
             return
-        if self.phase == 'locked' and not (self.locked or lock_silent):
-            self.get_logger().info('unlocked: replaying the interrupted episode')
-            self._start_episode()
+        if self.phase in ('locked', 'stalled'):
+            # lockstep: the plant's newest state gets the safe command, at most once per watchdog
+            # period (20 ms), so a locked simulation idles at 50 Hz instead of racing
+            if self.cfg.mode == 'lockstep' and self.last_state_stamp > self.answered_stamp:
+                self._send_safe(self.last_state_stamp)
             return
         if self.phase == 'resetting' and now - self.reset_t0 > self.cfg.reset_timeout * 1e9:
+            self.reset_failure = f'no answer within {self.cfg.reset_timeout} s'
             self.get_logger().warn(f'reset did not answer within {self.cfg.reset_timeout} s')
             self._retry_reset()
             return
-        if self.phase != 'running' or self.cfg.mode != 'lockstep' or self.tick_stamp < 0:
+        if self.phase != 'running' or self.cfg.mode != 'lockstep':
             return
-        if not self.forwarded and self.selected >= 0:
+        if self.tick_stamp < 0 and self.reset_client is not None and \
+                now - self.last_plant_rx > self.cfg.reset_timeout * 1e9:
+            # the reset was answered but its state never came (lost to a writer that had not yet
+            # matched us): reset again
+            self.reset_failure = f'no state within {self.cfg.reset_timeout} s of the answer'
+            self.get_logger().warn(f'the plant answered the reset but sent no state within {self.cfg.reset_timeout} s')
+            self.phase = 'resetting'
+            self._retry_reset()
+            return
+        if self.tick_stamp >= 0 and not self.forwarded and self.selected >= 0:
+            # waiting for the selected controller: its deadline runs from the tick's state
             if now - self.tick_t0 > self.cfg.inputs[self.selected].timeout * 1e9:
                 i = self.selected
                 self.missed[i] += 1
@@ -436,14 +531,40 @@ class MixerNode(Node):
                                            f'within {self.cfg.inputs[i].timeout} s: masked until it is back')
                 self.dead[i] = True
                 self._mask_and_redraw(i)
-        elif self.awaiting_reward and self.last_plant_rx is not None and \
-                now - self.last_plant_rx > self.cfg.plant_timeout * 1e9:
-            self._fatal(f'the plant sent no reward for {self.cfg.plant_timeout} s after a command; '
-                        'stopping learning (nothing more is forwarded)')
+        elif self.last_plant_rx is not None and now - self.last_plant_rx > self.cfg.plant_timeout * 1e9:
+            # waiting for the plant: the reward of a forwarded command, or the next state
+            what = 'the reward of the forwarded command' if self.awaiting_reward else 'the next state'
+            self._fatal(f'the plant sent nothing for {self.cfg.plant_timeout} s (plant_timeout) while the mixer '
+                        f'waited for {what}; stopping learning (nothing more is forwarded)')
+        elif self.awaiting_reward and self.pending_state is None and \
+                now - self.sent_t0 > RESEND_S * 1e9 * (self.resends + 1):
+            self.resends += 1
+            self.get_logger().warn(f'no reward {RESEND_S * self.resends:.1f} s after the command for tick '
+                                   f'{self.tick_stamp}: sending it again', throttle_duration_sec=5.0)
+            self.pub_cmd.publish(self.sent_cmd)
+
+    def _check_lock(self, now) -> bool:
+        """Enter or leave the lock; True when the phase changed."""
+        lock_silent = (self.cfg.lock_timeout > 0 and
+                       (self.last_lock_rx is None or now - self.last_lock_rx > self.cfg.lock_timeout * 1e9))
+        if (self.locked or lock_silent) and self.phase in ('running', 'resetting', 'stalled'):
+            why = (f'{self.cfg.lock_topic} is true' if self.locked else
+                   f'nothing on {self.cfg.lock_topic} for {self.cfg.lock_timeout} s (dead-man)')
+            self.get_logger().warn(f'locked ({why}): sending the safe command, learning paused')
+            self.phase = 'locked'
+            if self.cfg.mode == 'lockstep' and self.last_state_stamp > self.answered_stamp:
+                self._send_safe(self.last_state_stamp)  # the plant's newest state, if not answered yet
+            return True
+        if self.phase == 'locked' and not (self.locked or lock_silent):
+            self.get_logger().info('unlocked: replaying the interrupted episode')
+            self._start_episode()
+            return True
+        return False
 
     def _on_lock(self, msg):
         self.last_lock_rx = self.steady.now().nanoseconds
         self.locked = bool(msg.data)
+        self._check_lock(self.last_lock_rx)  # at once: no forwarded command after a lock arrived
 
     # -- outputs ---------------------------------------------------------------------------------
     def _publish_probabilities(self):
@@ -469,10 +590,13 @@ class MixerNode(Node):
         for i, n in enumerate(self.names):
             st = DiagnosticStatus(name=f'mixer: {n}', hardware_id=self.cfg.inputs[i].topic)
             age = None if self.last_rx[i] is None else (now - self.last_rx[i]) * 1e-9
-            if self.last_rx[i] is None:
-                st.level, st.message = DiagnosticStatus.WARN, 'no command received yet'
-            elif self.dead[i]:
+            if self.dead[i]:
                 st.level, st.message = DiagnosticStatus.ERROR, 'masked: missed its tick deadline'
+            elif self.reject_reason[i]:
+                st.level = DiagnosticStatus.WARN
+                st.message = f'its latest command was rejected ({self.reject_reason[i]})'
+            elif self.last_rx[i] is None:
+                st.level, st.message = DiagnosticStatus.WARN, 'no command received yet'
             else:
                 st.level, st.message = DiagnosticStatus.OK, 'live'
             st.values = [KeyValue(key='received', value=str(int(self.received[i]))),
@@ -483,8 +607,10 @@ class MixerNode(Node):
                          KeyValue(key='probability', value=f'{self.learner.probabilities[i]:.4f}')]
             arr.status.append(st)
         st = DiagnosticStatus(name='mixer: learner', hardware_id=self.get_fully_qualified_name())
-        st.level = DiagnosticStatus.OK if self.phase in ('running', 'resetting', 'finished') else DiagnosticStatus.WARN
-        st.message = self.phase
+        st.level = (DiagnosticStatus.OK if self.phase in ('running', 'resetting', 'finished') else
+                    DiagnosticStatus.ERROR if self.phase in ('stalled', 'failed') else DiagnosticStatus.WARN)
+        st.message = {'stalled': 'stalled: no controller is live, safe command, learning paused',
+                      'locked': 'locked: safe command, learning paused'}.get(self.phase, self.phase)
         st.values = [KeyValue(key='iteration', value=str(self.learner.iteration)),
                      KeyValue(key='episodes', value=str(self.episodes)),
                      KeyValue(key='ticks', value=str(self.ticks)),
@@ -530,7 +656,7 @@ class MixerNode(Node):
             if ck['controllers'] != self.names:
                 raise ValueError(f"checkpoint controllers {ck['controllers']} differ from {self.names}")
             self.learner.load_state_dict(ck['learner'])
-        except (OSError, ValueError, KeyError) as exc:
+        except (OSError, ValueError, KeyError, TypeError) as exc:
             raise ValueError(f'cannot resume from checkpoint {path}: {exc}') from None
         self.episodes, self.ticks = ck['episodes'], ck['ticks']
         self.theta_history, self.probability_history = ck['theta_history'], ck['probability_history']
@@ -549,20 +675,52 @@ class MixerNode(Node):
         if not self.done.done():
             self.done.set_result(True)
 
-    def _fatal(self, message):
+    def _fatal(self, message, code: int = 3):
+        """Stop: 2 for a configuration / wiring error, 3 for a fault of the graph (plant, reset)."""
         self.get_logger().error(message)
-        self.exit_code = 3
+        self.exit_code = code
         self.phase = 'failed'
         self.write_result()
         if not self.done.done():
             self.done.set_result(False)
 
 
+def _typed(key, name):
+    try:
+        return message_class(name)
+    except ValueError as exc:
+        raise ValueError(f'parameter {key!r}: {exc}') from None
+
+
+def _check_params_files(argv) -> None:
+    """Every ``--params-file`` is readable YAML (rcl would only say "Couldn't parse params file")."""
+    argv = list(argv)
+    for i, a in enumerate(argv[:-1]):
+        if a == '--params-file':
+            path = argv[i + 1]
+            try:
+                with open(path) as f:
+                    yaml.safe_load(f)
+            except OSError as exc:
+                raise ValueError(f'cannot read the parameters file {path}: {exc.strerror}') from None
+            except yaml.YAMLError as exc:
+                mark = getattr(exc, 'problem_mark', None)
+                where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark is not None else ''
+                raise ValueError(f'the parameters file {path} is not valid YAML: '
+                                 f"{getattr(exc, 'problem', None) or exc}{where}") from None
+
+
 def main(args=None):
-    rclpy.init(args=args)
+    try:
+        _check_params_files(sys.argv if args is None else args)
+        rclpy.init(args=args)
+    except ValueError as exc:
+        fail('mixer', str(exc))
+    except Exception as exc:  # noqa: BLE001 - rcl's argument errors (RCLError)
+        fail('mixer', f'cannot start with these arguments: {str(exc).splitlines()[0]}')
     try:
         node = MixerNode()
-    except ValueError as exc:
+    except (ValueError, ParameterException) as exc:
         fail('mixer', str(exc))
     t0 = time.monotonic()
     try:

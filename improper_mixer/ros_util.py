@@ -1,48 +1,75 @@
 """Small rclpy helpers shared by the project's nodes (the only place executors are chosen)."""
 from __future__ import annotations
 
+import os
 import sys
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.task import Future
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ['make_executor', 'spin', 'stamp_ns', 'set_stamp', 'STREAM_QOS', 'LATCHED_QOS']
+__all__ = ['make_executor', 'spin', 'spin_nodes', 'stamp_ns', 'set_stamp', 'fail', 'STREAM_QOS', 'LATCHED_QOS',
+           'CLOCK_QOS', 'DEFAULT_EXECUTOR']
 
-# Lockstep traffic: reliable, deep enough that a burst is never dropped by a slow subscriber.
-STREAM_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+# Lockstep traffic: reliable, and a publisher history deep enough to resend what a starved
+# subscriber (the recorder on a loaded 2-core machine) missed: at 1000+ ticks/s a depth of 100
+# covers only 0.1 s and whole blocks of ticks were lost from bags; 5000 covers seconds.
+STREAM_QOS = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,
                         history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.VOLATILE)
 # Latched: late joiners (ros2 topic echo, the recorder) get the last value.
 LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# rclpy's TimeSource subscribes best-effort depth 1; a reliable publisher serves it too.
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
+
+DEFAULT_EXECUTOR = 'events'
 
 
-def make_executor(kind: str = 'events'):
-    """``events`` (rclpy.experimental.EventsExecutor, measured ~10x faster here) or ``single``."""
+def make_executor(kind: str | None = None, context=None):
+    """The executor for our nodes: ``events`` (rclpy.experimental.EventsExecutor) or ``single``.
+
+    Chosen by measurement (bench/ros_loop.py): the EventsExecutor is several times faster here.
+    The environment variable IMPROPER_MIXER_EXECUTOR overrides the default.
+    """
+    kind = kind or os.environ.get('IMPROPER_MIXER_EXECUTOR', DEFAULT_EXECUTOR)
     if kind == 'events':
         from rclpy.experimental import EventsExecutor
-        return EventsExecutor()
+        return EventsExecutor(context=context)
     if kind == 'single':
-        return SingleThreadedExecutor()
+        return SingleThreadedExecutor(context=context)
     raise ValueError(f"executor must be 'events' or 'single', got {kind!r}")
 
 
-def spin(nodes, executor: str = 'events', until=None) -> None:
-    """Spin nodes until shutdown (SIGINT/SIGTERM) or until the future ``until`` completes."""
-    ex = make_executor(executor)
+def spin_nodes(nodes, executor=None, until=None) -> None:
+    """Spin ``nodes`` on one executor until shutdown, or until ``until`` (a callable returning
+    True, or a Future that is done)."""
+    if not hasattr(executor, 'spin_once'):
+        executor = make_executor(executor)
     for n in nodes:
-        ex.add_node(n)
-    # A spin_once loop, not ex.spin() / spin_until_future_complete(): with rclpy 7.1.6 the
-    # EventsExecutor's blocking spins busy-wait (a core while idle) and never see the context's
-    # shutdown, so SIGINT/SIGTERM could not stop the node; spin_once(timeout) behaves.
+        executor.add_node(n)
+    if until is not None and hasattr(until, 'done'):
+        until = until.done
+    # A spin_once loop, never executor.spin(): rclpy 7.1.6's EventsExecutor.spin() busy-waits
+    # (a core at 30-100 % while idle) and ignores the context's shutdown, so SIGINT could not stop
+    # it; its spin_once(timeout) blocks properly and returns on shutdown.
+    context = executor.context if hasattr(executor, 'context') else None
+    ok = (lambda: context.ok()) if context is not None else rclpy.ok
     try:
-        while ex.context.ok() and (until is None or not until.done()):
-            ex.spin_once(timeout_sec=0.1)
+        while ok() and (until is None or not until()):
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        ex.shutdown()
+        for n in nodes:
+            executor.remove_node(n)
+        shutdown = getattr(executor, 'shutdown', None)
+        if shutdown is not None:
+            shutdown()
+
+
+def spin(nodes, executor: str | None = None, until=None) -> None:
+    """Alias of :func:`spin_nodes` taking the executor by name."""
+    spin_nodes(nodes, executor, until)
 
 
 def stamp_ns(stamp) -> int:

@@ -17,36 +17,27 @@ from __future__ import annotations
 
 import array
 import math
-import os
 import struct
 
 import numpy as np
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from improper_mixer.ros_util import (CLOCK_QOS, DEFAULT_EXECUTOR, LATCHED_QOS, STREAM_QOS,  # noqa: F401
+                                     make_executor, spin_nodes, stamp_ns)
 
 __all__ = ['STREAM_QOS', 'LATCHED_QOS', 'CLOCK_QOS', 'PLANT_COMMAND_TYPES', 'CONTROLLER_COMMAND_TYPES',
            'StateCodec', 'WrenchCommandCodec', 'JointCommandCodec', 'command_codec', 'JointStatePacker',
            'WrenchPacker', 'pack_clock', 'parse_joint_state', 'parse_wrench_force_x', 'declare_defaults',
            'parameters_dict', 'make_executor', 'spin_nodes', 'run_node', 'stamp_ns', 'DEFAULT_EXECUTOR']
 
-# docs/design.md: reliable, keep_last depth 100 for state/command/reward/selected.
-STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.VOLATILE)
-LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
-# rclpy's TimeSource subscribes best-effort depth 1; a reliable publisher serves it too.
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
+# QoS, executors and the spin loop are shared with the mixer (improper_mixer.ros_util).
 
 # Command message type by plant kind (what the plant subscribes to) and by controller kind.
 PLANT_COMMAND_TYPES = {'cartpole': 'geometry_msgs/msg/WrenchStamped', 'two_queues': 'sensor_msgs/msg/JointState',
                        'path_graph': 'sensor_msgs/msg/JointState'}
 CONTROLLER_COMMAND_TYPES = {'linear_feedback': 'geometry_msgs/msg/WrenchStamped', 'queue': 'sensor_msgs/msg/JointState'}
-
-
-def stamp_ns(stamp) -> int:
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
 # -- raw CDR -----------------------------------------------------------------------------------
@@ -346,45 +337,6 @@ def parameters_dict(node) -> dict:
             value = list(value)
         out[name] = value
     return out
-
-
-DEFAULT_EXECUTOR = 'events'
-
-
-def make_executor(kind: str | None = None, context=None):
-    """The executor for our nodes: ``events`` (rclpy.experimental.EventsExecutor) or ``single``.
-
-    Chosen by measurement (bench/ros_loop.py): the EventsExecutor is the faster one here. The
-    environment variable IMPROPER_MIXER_EXECUTOR overrides the default.
-    """
-    kind = kind or os.environ.get('IMPROPER_MIXER_EXECUTOR', DEFAULT_EXECUTOR)
-    if kind == 'events':
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor(context=context)
-    if kind == 'single':
-        return SingleThreadedExecutor(context=context)
-    raise ValueError(f"IMPROPER_MIXER_EXECUTOR must be 'events' or 'single', got {kind!r}")
-
-
-def spin_nodes(nodes, executor=None, until=None) -> None:
-    """Spin ``nodes`` on one executor until shutdown, or until ``until()`` turns true."""
-    executor = executor or make_executor()
-    for n in nodes:
-        executor.add_node(n)
-    # A spin_once loop, never executor.spin(): rclpy 7.1.6's EventsExecutor.spin() busy-waits
-    # (a core at 30-100 % while idle) and ignores the context's shutdown, so SIGINT could not stop
-    # it; its spin_once(timeout) blocks properly and returns on shutdown.
-    context = executor.context if hasattr(executor, 'context') else None
-    ok = (lambda: context.ok()) if context is not None else rclpy.ok
-    try:
-        while ok() and (until is None or not until()):
-            executor.spin_once(timeout_sec=0.1)
-    finally:
-        for n in nodes:
-            executor.remove_node(n)
-        shutdown = getattr(executor, 'shutdown', None)
-        if shutdown is not None:
-            shutdown()
 
 
 def run_node(factory, args=None) -> int:

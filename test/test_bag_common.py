@@ -150,7 +150,8 @@ def stop_process(proc, sig=signal.SIGINT, timeout: float = 10.0) -> int:
 
 
 def process_log(proc) -> str:
-    proc.log_file.flush()
+    if not proc.log_file.closed:
+        proc.log_file.flush()
     return pathlib.Path(proc.log_path).read_text()
 
 

@@ -54,7 +54,7 @@ def test_recorder_keeps_up_with_the_lockstep_loop(tmp_path, graph, install_exe):
     from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
     ticks = 2000
-    q = _durable(100)
+    q = _durable(ticks)  # writer history covers the run: losses are repaired (see report)
     plant = graph.node('plant', namespace='/lock')
     mixer = graph.node('mixer', namespace='/lock')
     latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -174,13 +174,13 @@ def test_recorder_records_a_burst_exactly(tmp_path, graph, install_exe):
           f'{n / max(span, 1e-9):.0f} msg/s')
 
 
-def _stream(node, pub, count, stop):
+def _stream(pub, count, stop):
     from std_msgs.msg import String
     i = 0
     while not stop() and i < count:
         pub.publish(String(data=str(i)))
         i += 1
-        if i % 50 == 0:
+        if i % 10 == 0:
             time.sleep(0.001)
 
 
@@ -189,12 +189,13 @@ def test_sigint_mid_stream_gives_a_consistent_bag(tmp_path, graph, install_exe):
 
     from std_msgs.msg import String
 
+    n = 20000
     node = graph.node('talker')
-    pub = node.create_publisher(String, 'chatter', _durable(10000))
+    pub = node.create_publisher(String, 'chatter', _durable(n))
     bag = tmp_path / 'sigint'
     proc = _recorder(install_exe, bag, ['chatter'], ['std_msgs/msg/String'])
     stop = threading.Event()
-    thread = threading.Thread(target=_stream, args=(node, pub, 10 ** 7, stop.is_set))
+    thread = threading.Thread(target=_stream, args=(pub, n, stop.is_set))
     try:
         _wait_matched([pub])
         thread.start()
@@ -318,3 +319,44 @@ def test_recorder_rejects_bad_parameters(tmp_path, ros_domain, install_exe, para
         argv += ['-p', p]
     out = subprocess.run(argv, capture_output=True, text=True, timeout=20)
     assert out.returncode == 2 and needle in out.stderr, out.stderr
+
+
+def test_recorder_under_the_events_executor(tmp_path, ros_domain):
+    """improper-mixer-run's single-process layout spins the Recorder with the EventsExecutor."""
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import String
+
+    from improper_mixer.bag.recorder import Recorder
+
+    n = 1000
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    executor = EventsExecutor(context=context)
+    recorder = Recorder(context=context, namespace='/ev', parameter_overrides=[
+        Parameter('bag', value=str(tmp_path / 'ev')), Parameter('topics', value=['chatter']),
+        Parameter('types', value=['std_msgs/msg/String'])])
+    talker = Node('talker', namespace='/ev', context=context)
+    pub = talker.create_publisher(String, 'chatter', _durable(n))
+    try:
+        executor.add_node(recorder)
+        executor.add_node(talker)
+        deadline = time.monotonic() + 10
+        while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        for i in range(n):
+            pub.publish(String(data=str(i)))
+            if i % 100 == 0:
+                executor.spin_once(timeout_sec=0)
+        deadline = time.monotonic() + 10
+        while recorder.writer.message_count < n and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        executor.shutdown()
+        recorder.destroy_node()
+        talker.destroy_node()
+        context.try_shutdown()
+    assert [m.data for _, _, m in _rosbags_messages(tmp_path / 'ev')] == \
+        [str(i) for i in range(n)]

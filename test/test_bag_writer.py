@@ -117,7 +117,9 @@ def test_roundtrip_rosbags_directory_and_bare_mcap(tmp_path, graph):
 
 
 def test_serialize_gives_the_wire_bytes(graph):
-    """serialize() == what a raw subscription receives; serialize_message is padded garbage."""
+    """serialize() == what a raw subscription receives (in-process delivery leaves out the
+    final padding to a multiple of 4, which another process receives: see test_bag_replay);
+    serialize_message adds garbage that rosbags rejects."""
     from rclpy.qos import QoSProfile
     from rclpy.serialization import deserialize_message, serialize_message
     from rosbags.serde import SerdeError
@@ -146,7 +148,7 @@ def test_serialize_gives_the_wire_bytes(graph):
     padded = 0
     for _, type_name, msg, _ in sent:
         wire = next(order[type_name])
-        assert serialize(msg) == wire, type_name
+        assert serialize(msg) == wire + bytes(-len(wire) % 4), type_name
         assert deserialize_message(serialize_message(msg), type(msg)) == msg
         if len(serialize_message(msg)) > len(wire):
             padded += 1

@@ -64,7 +64,7 @@ def test_nonconcavity_moves_towards_the_optimal_corner():
 
 
 def test_nonconcavity_with_paper_estimator_runs_rollouts():
-    r = ex.run_experiment('nonconcavity', trials=2, iterations=2, write=False, progress=False,
+    r = ex.run_experiment("nonconcavity", trials=2, iterations=2, write=False, progress=False, estimator="paper",
                           eval_episodes=50, grid_points=5)
     assert r['settings']['estimator'] == 'paper' and r['settings']['learning_rate'] == 1e-4
     assert r['settings']['runs'] == 10 and r['settings']['rollouts'] == 10

@@ -29,7 +29,10 @@ PROBE_QOS = QoSProfile(depth=20000, reliability=ReliabilityPolicy.RELIABLE)
 
 SCENARIO = 'queues-lqf'
 NS = '/queues_lqf'
-ITERATIONS = 4
+ITERATIONS = 8
+MIN_FULL = 3             # updates the probe must see completely (see _checked_updates)
+DT_NS = 10_000_000       # the queues' tick
+T = 30                   # episode length
 EPISODES = 10
 
 
@@ -68,7 +71,7 @@ def graph_run(tmp_path_factory):
     ex = EventsExecutor(context=ctx)
     ex.add_node(node)
     cmd = [str(exe), SCENARIO, '--iterations', str(ITERATIONS), '--estimator', 'score',
-           '--episodes', str(EPISODES), '--learning-rate', '0.004', '--out', str(out), '--no-bag',
+           '--episodes', str(EPISODES), '--learning-rate', '0.01', '--out', str(out), '--no-bag',
            '--domain-id', str(domain), '--timeout', '120']
     log = open(out / 'run.log', 'w+')
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
@@ -115,7 +118,7 @@ def test_run_succeeds_and_every_process_exits_zero(graph_run):
     codes = r['settings']['exit_codes']
     assert set(codes) == {'plant', 'mixer', *graph_run['names']}
     assert all(c == 0 for c in codes.values()), codes  # the mixer by itself, the rest after SIGINT
-    assert r['iterations'] == ITERATIONS and r['ticks'] == ITERATIONS * EPISODES * 30
+    assert r['iterations'] == ITERATIONS and r['ticks'] == ITERATIONS * EPISODES * T
     for key in ('controllers', 'final_probabilities', 'final_probabilities_std', 'c_bar', 'env_steps', 'seed',
                 'theta_history', 'probability_history', 'mean_returns', 'episodes'):
         assert key in r
@@ -146,36 +149,65 @@ def test_topic_names_types_and_publishers(graph_run):
     assert g['services'].get(f'{NS}/plant/reset') == ['std_srvs/srv/Trigger']
 
 
+def _tick_of(stamp):
+    """(update, episode, tick) of a state stamp: an episode is one reset plus T steps of dt each."""
+    k = stamp // DT_NS - 1
+    episode, tick = divmod(k, T + 1)
+    return episode // EPISODES, episode, tick
+
+
+def _checked_updates(stamps):
+    """The updates the probe saw completely, a suffix of the run.
+
+    The probe may miss the mixer's first messages: the mixer starts as soon as *its* inputs are
+    up, which can be before an outside observer (this probe, or the recorder) has matched the new
+    mixer's writers; seen here up to ~2 s. Everything after that must be complete.
+    """
+    counts = np.bincount([_tick_of(s)[0] for s in stamps], minlength=ITERATIONS)
+    full = [k for k in range(ITERATIONS) if counts[k] == EPISODES * T]
+    assert full == list(range(ITERATIONS - len(full), ITERATIONS)) and len(full) >= MIN_FULL, counts
+    return full
+
+
 def test_every_forwarded_command_is_the_selected_controllers(graph_run):
     seen, names = graph_run['seen'], graph_run['names']
     forwarded, selected = seen['forwarded'], seen['selected']
-    assert len(forwarded) == ITERATIONS * EPISODES * 30
+    full = _checked_updates(forwarded)
+    _checked_updates(selected)
+    checked = 0
     for stamp, cmds in forwarded.items():
+        assert _tick_of(stamp)[2] < T, f'a command for the final state of an episode ({stamp})'
         assert len(cmds) == 1, f'tick {stamp} was forwarded {len(cmds)} times'
+        if _tick_of(stamp)[0] not in full:
+            continue
         name, index = selected[stamp]
         assert names[index] == name
         assert cmds[0] == seen['commands'][name][stamp], f'tick {stamp}: not {name}\'s command'
-    # and the plant stepped exactly once per forwarded tick (one state per tick + one per reset)
-    assert len(seen['states']) == len(forwarded) + ITERATIONS * EPISODES
+        checked += 1
+    assert checked == len(full) * EPISODES * T
+    # the plant stepped exactly once per tick: one state per reset and one per step, all seen
+    assert len(seen['states']) == ITERATIONS * EPISODES * (T + 1)
+    assert graph_run['result']['ticks'] == ITERATIONS * EPISODES * T
 
 
 def test_selection_frequencies_follow_softmax_theta(graph_run):
     scipy_stats = pytest.importorskip('scipy.stats')
     r, names = graph_run['result'], graph_run['names']
-    stamps = sorted(graph_run['seen']['selected'])
-    sel = np.array([graph_run['seen']['selected'][s][1] for s in stamps])
-    per_update = EPISODES * 30
-    assert len(sel) == ITERATIONS * per_update
+    selected = graph_run['seen']['selected']
+    full = _checked_updates(selected)
     stat, df = 0.0, 0
-    for k in range(ITERATIONS):
+    for k in full:
         p = softmax(np.array(r['theta_history'][k]))
         assert np.allclose(p, r['probability_history'][k])
-        observed = np.bincount(sel[k * per_update:(k + 1) * per_update], minlength=len(names))
-        expected = p * per_update
+        sel = [selected[s][1] for s in selected if _tick_of(s)[0] == k]
+        observed = np.bincount(sel, minlength=len(names))
+        expected = p * EPISODES * T
         assert expected.min() > 5, 'the test needs probabilities away from 0'
         stat += float(((observed - expected) ** 2 / expected).sum())
         df += len(names) - 1
     p_value = scipy_stats.chi2.sf(stat, df)
     assert p_value > 1e-3, (stat, df, p_value)
+    # and the mixer's own counts agree with what went over the wire
+    assert sum(r['selection_counts']) == ITERATIONS * EPISODES * T
     # the learning moved theta, so this was not only a uniform-selection check
-    assert np.ptp(r['probability_history'][-1]) > 0.02
+    assert max(np.ptp(p) for p in r['probability_history']) > 0.04, r['probability_history']

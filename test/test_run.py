@@ -24,13 +24,15 @@ from improper_mixer.rollout import OfflineRunner
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-def offline_thetas(scenario: str, iterations: int, **mixer_overrides):
-    sc = scenarios.load_scenario(scenario)
-    mixer = dict(sc.mixer, **mixer_overrides)
-    learner = scenarios.learner_from_params(len(sc.controllers), mixer)
-    runner = OfflineRunner(sc.build_plant(), sc.build_controllers(), int(mixer['episode_length']),
-                           float(mixer['gamma']), seed=int(mixer['seed']), dwell_ticks=int(mixer['dwell_ticks']),
-                           common_random_numbers=False)
+def offline_thetas(scenario: str, iterations: int, mixer=None, plant=None, controllers=None):
+    """theta after each update of the offline batch run of a scenario with these overrides."""
+    sc = scenarios.load_scenario(scenario).with_overrides(mixer=mixer, plant=plant)
+    for name, params in sc.controllers:
+        params.update((controllers or {}).get(name, {}))
+    m = sc.mixer
+    learner = scenarios.learner_from_params(len(sc.controllers), m)
+    runner = OfflineRunner(sc.build_plant(), sc.build_controllers(), int(m['episode_length']), float(m['gamma']),
+                           seed=int(m['seed']), dwell_ticks=int(m['dwell_ticks']), common_random_numbers=False)
     thetas = [learner.theta.tolist()]
     for _ in range(iterations):
         runner.iterate([learner])
@@ -45,48 +47,48 @@ def run_cli(install_exe, args, out, timeout=150):
     return proc, result
 
 
-FAITHFUL = [
-    # scenario, layout, CLI flags, offline overrides
-    ('queues-equal', 'processes', ['--estimator', 'paper', '--runs', '2', '--rollouts', '2'],
-     {'estimator': 'paper', 'runs': 2, 'rollouts': 2}),
-    ('queues-equal', 'processes', ['--estimator', 'score', '--episodes', '4', '--learning-rate', '0.001'],
-     {'estimator': 'score', 'episodes': 4, 'learning_rate': 0.001}),
-    ('cartpole-asymmetric', 'processes', ['--runs', '2', '--rollouts', '2', '--seed', '3'],
-     {'runs': 2, 'rollouts': 2, 'seed': 3}),
-    ('path-graph', 'single', ['--estimator', 'paper', '--runs', '2', '--rollouts', '2', '--episode-length', '20'],
-     {'estimator': 'paper', 'runs': 2, 'rollouts': 2, 'episode_length': 20}),
-    ('queues-nonstationary', 'single', ['--estimator', 'score', '--episodes', '3', '--seed', '5',
-                                        '--set', 'plant.schedule_episodes=[2, 5]'],
-     None),  # the schedule is a plant parameter: compared below with a patched scenario
-]
+ZERO_GAIN = {'gain_mode': 'given', 'gain': [0.0, 0.0, 0.0, 0.0]}
+FAITHFUL = {
+    # id: (scenario, layout, CLI flags, offline overrides: mixer, plant, controllers)
+    'queues-equal-paper': ('queues-equal', 'processes', ['--estimator', 'paper', '--runs', '2', '--rollouts', '2'],
+                           ({'estimator': 'paper', 'runs': 2, 'rollouts': 2}, None, None)),
+    'queues-equal-score': ('queues-equal', 'processes', ['--estimator', 'score', '--episodes', '4',
+                                                         '--learning-rate', '0.001'],
+                           ({'estimator': 'score', 'episodes': 4, 'learning_rate': 0.001}, None, None)),
+    # episodes that end early (the pole falls under a zero gain): terminated rewards, shorter episodes
+    'cartpole-falls-paper': ('cartpole-asymmetric', 'processes',
+                             ['--runs', '2', '--rollouts', '2', '--episode-length', '80',
+                              '--set', 'plant.reward=alive', '--set', 'k_opt.gain_mode=given',
+                              '--set', 'k_opt.gain=[0.0, 0.0, 0.0, 0.0]'],
+                             ({'runs': 2, 'rollouts': 2, 'episode_length': 80},
+                              {'reward': 'alive', 'episode_length': 80}, {'k_opt': ZERO_GAIN})),
+    'path-graph-single-paper': ('path-graph', 'single', ['--estimator', 'paper', '--runs', '2', '--rollouts', '2',
+                                                         '--episode-length', '20'],
+                                ({'estimator': 'paper', 'runs': 2, 'rollouts': 2, 'episode_length': 20},
+                                 {'episode_length': 20}, None)),
+    'nonstationary-single-score': ('queues-nonstationary', 'single',
+                                   ['--estimator', 'score', '--episodes', '3', '--seed', '5',
+                                    '--set', 'plant.schedule_episodes=[2, 5]'],
+                                   ({'estimator': 'score', 'episodes': 3, 'seed': 5},
+                                    {'schedule_episodes': [2, 5], 'seed': 5}, None)),
+}
 
 
-@pytest.mark.parametrize('scenario,layout,flags,overrides', FAITHFUL,
-                         ids=[f'{s}-{lay}-{f[1] if f[0] == "--estimator" else "paper"}' for s, lay, f, _ in FAITHFUL])
-def test_faithful_transport_graph_equals_offline(ros_domain, install_exe, tmp_path, scenario, layout, flags,
-                                                 overrides):
-    iterations = 3
+@pytest.mark.parametrize('case', list(FAITHFUL))
+def test_faithful_transport_graph_equals_offline(ros_domain, install_exe, tmp_path, case):
+    scenario, layout, flags, (mixer, plant, controllers) = FAITHFUL[case]
+    iterations = 3 if 'falls' not in case else 2
     proc, result = run_cli(install_exe, [scenario, '--iterations', str(iterations), '--no-bag', '--layout', layout,
                                          *flags], tmp_path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    if overrides is None:  # queues-nonstationary with a plant override: build the offline side by hand
-        sc = scenarios.load_scenario(scenario).with_overrides(plant={'schedule_episodes': [2, 5]},
-                                                              mixer={'estimator': 'score', 'episodes': 3, 'seed': 5})
-        learner = scenarios.learner_from_params(len(sc.controllers), sc.mixer)
-        runner = OfflineRunner(sc.build_plant(), sc.build_controllers(), int(sc.mixer['episode_length']),
-                               float(sc.mixer['gamma']), seed=5, common_random_numbers=False)
-        expect = [learner.theta.tolist()]
-        for _ in range(iterations):
-            runner.iterate([learner])
-            expect.append(learner.theta.tolist())
-        steps = runner.env_steps
-    else:
-        expect, steps = offline_thetas(scenario, iterations, **overrides)
+    expect, steps = offline_thetas(scenario, iterations, mixer, plant, controllers)
     got = result['theta_history']
     assert len(got) == iterations + 1
     assert np.max(np.abs(np.array(got) - np.array(expect))) <= 1e-12
     assert got == expect  # in fact bit for bit
     assert result['env_steps'] == steps
+    if 'falls' in case:
+        assert steps < result['episodes'] * 80  # some episodes did end early
     assert result['final_probabilities_std'] == [0.0] * len(result['controllers'])
     support = [result['controllers'].index(n) for n in result['support']]
     assert result['c_bar'] == min(min(p[i] for i in support) for p in result['probability_history'])

@@ -15,8 +15,11 @@ Usage::
 * ``selected.png``: the selected controller index over ticks (``mixer/selected``);
 * ``returns.png``: episode returns and the per-update mean return (``mixer/progress``);
 * ``c_bar.png`` / ``c_bar.csv``: ``c_t = min_{s <= t} min_{m in S} pi_s(m)``, the running minimum
-  over updates of the smallest probability over the controllers ``S`` (all, or ``--support``),
-  and ``c_bar_t``, its average over the given bags (runs), aligned by update index.
+  over updates of the smallest probability over the controllers ``S``, and ``c_bar_t``, its
+  average over the given bags (runs), aligned by update index: the statistic of
+  :mod:`improper_mixer.experiments`. ``S`` is ``--support``, else the known support of the best
+  mixture of the run's scenario, else the controllers the final mixture gives > 0.05 (the rule
+  of ``improper-mixer-run``).
 
 With several bags the per-run plots are prefixed with each bag's name.
 """
@@ -27,7 +30,7 @@ import datetime
 import math
 import pathlib
 import sys
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -76,7 +79,8 @@ def format_info(info: BagInfo) -> str:
     lines.append(f"{'Service:':<{width}}0")
     lines.append('Service information: ')
     if info.custom_data:
-        pairs = ', '.join(f'{k}={v}' for k, v in sorted(info.custom_data.items()))
+        pairs = ', '.join(f'{k}={v if len(v) <= 40 else v[:37] + "..."}'
+                          for k, v in sorted(info.custom_data.items()))
         lines.append(f"{'Run parameters:':<{width}}{pairs}")
     if not info.finished:
         lines.append(f"{'Note:':<{width}}unfinished MCAP (writer stopped without closing): "
@@ -173,15 +177,36 @@ def load_run(path) -> Dict[str, object]:
     return run
 
 
-def _support_columns(names: List[str], support: Optional[Sequence[str]]):
-    if not support:
-        return None
-    wanted = [s.strip() for item in support for s in item.split(',') if s.strip()]
-    missing = [s for s in wanted if s not in names]
-    if missing:
-        raise ValueError(f'--support names {missing} are not controllers of the run '
-                         f'({", ".join(names) or "no mixer/probabilities recorded"})')
-    return [names.index(s) for s in wanted]
+def _support_columns(names: List[str], support: Optional[Sequence[str]],
+                     run: Optional[Dict[str, object]] = None) -> Tuple[List[int], str]:
+    """Controller columns ``c_t`` is taken over, and where that choice comes from.
+
+    ``--support`` names them; otherwise, as ``improper-mixer-run`` does for ``result.json``, the
+    known support of the best mixture for the run's scenario (``custom_data`` key ``scenario``,
+    :data:`improper_mixer.experiments.SPECS`), else the controllers the final mixture gives
+    more than 0.05.
+    """
+    if support:
+        wanted = [s.strip() for item in support for s in item.split(',') if s.strip()]
+        missing = [s for s in wanted if s not in names]
+        if missing:
+            raise ValueError(f'--support names {missing} are not controllers of the run '
+                             f'({", ".join(names) or "no mixer/probabilities recorded"})')
+        return [names.index(s) for s in wanted], '--support'
+    info = run.get('info') if run else None
+    scenario = info.custom_data.get('scenario') if info is not None else None
+    if scenario:
+        try:
+            from ..experiments import SPECS
+            spec = SPECS.get(scenario)
+            cols = [names.index(n) for n in (spec.support or ()) if n in names] if spec else []
+            if cols:
+                return cols, f'scenario {scenario}'
+        except Exception:  # noqa: BLE001 - the offline module is optional here
+            pass
+    final = np.asarray(run['probabilities'])[-1] if run is not None else np.zeros(0)
+    cols = [i for i, p in enumerate(final) if p > 0.05] or list(range(len(names)))
+    return cols, 'final probability > 0.05'
 
 
 def report(bags: Sequence, out, support: Optional[Sequence[str]] = None) -> List[pathlib.Path]:
@@ -218,13 +243,16 @@ def report(bags: Sequence, out, support: Optional[Sequence[str]] = None) -> List
             summary.append(f'run.{key}: {value}')
         summary.append(f'updates: {len(probs)}')
         summary.append(f'ticks: {len(run["selected"])}')
-        summary.append(f'episodes: {len(run["progress"])}')
+        summary.append(f'progress_messages: {len(run["progress"])}')
+        if len(run['progress']):
+            summary.append(f'last_episode: {int(run["progress"][-1, 1])}')
         if len(probs):
-            columns = _support_columns(names, support)
+            columns, origin = _support_columns(names, support, run)
             c_t = running_min_support(probs, columns)
             c_runs.append(c_t)
             final = ', '.join(f'{n}={p:.6f}' for n, p in zip(names, probs[-1]))
             summary.append(f'final_probabilities: {final}')
+            summary.append(f'support: {", ".join(names[i] for i in columns)} ({origin})')
             summary.append(f'c_t_final: {c_t[-1]:.6g}')
             fig, ax = plt.subplots(figsize=(7, 4))
             for i, name in enumerate(names):
@@ -249,8 +277,9 @@ def report(bags: Sequence, out, support: Optional[Sequence[str]] = None) -> List
         if len(run['progress']):
             prog = run['progress']
             fig, ax = plt.subplots(figsize=(7, 4))
-            ax.plot(prog[:, 1], prog[:, 3], '.', markersize=3, label='last return')
-            ax.plot(prog[:, 1], prog[:, 2], '-', label='mean return (update)')
+            if np.isfinite(prog[:, 3]).any():
+                ax.plot(prog[:, 1], prog[:, 3], '.', markersize=3, label='last return')
+            ax.plot(prog[:, 1], prog[:, 2], '.-', label='mean return (update)')
             ax.set(xlabel='episode', ylabel='return', title='episode returns')
             ax.legend(loc='best', fontsize='small')
             save(fig, f'{prefix}returns.png')
@@ -278,8 +307,9 @@ def report(bags: Sequence, out, support: Optional[Sequence[str]] = None) -> List
             rows.append(f'{t},{mean[t]:.9g},' + ','.join(cells))
         csv.write_text('\n'.join(rows) + '\n')
         written.append(csv)
-        summary.append(f'support: {", ".join(support) if support else "all controllers"}')
-        summary.append(f'c_bar_final: {mean[-1]:.6g}')
+        summary.append(f'runs: {len(c_runs)}')
+        summary.append(f'c_bar_final: {mean[-1]:.6g}')  # c_bar_t at the last update (mean)
+        summary.append(f'c_bar_min_over_runs: {min(c[-1] for c in c_runs):.6g}')
     path = out / 'summary.txt'
     path.write_text('\n'.join(summary) + '\n')
     written.append(path)
@@ -299,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_report.add_argument('bags', nargs='+', metavar='BAG')
     p_report.add_argument('--out', help='output directory (default <first bag>_report)')
     p_report.add_argument('--support', nargs='+', metavar='NAME',
-                          help='controllers whose minimum probability c_t tracks (default all)')
+                          help="controllers c_t is taken over (default: the scenario's support)")
     p_reindex = sub.add_parser('reindex', help='rebuild metadata.yaml (and finish the MCAP)')
     p_reindex.add_argument('directory')
     p_reindex.add_argument('--keep-original', action='store_true',

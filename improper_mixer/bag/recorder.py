@@ -29,24 +29,31 @@ run_parameters : str
 sync_interval : float
     Seconds between two syncs of the bag (chunk finished, fsync, ``metadata.yaml``).
 
-Log time is the receive time: the node clock (``/clock``) when ``use_sim_time`` is true, else
-the middleware's reception timestamp; publish time is the publisher's source timestamp.
-SIGINT/SIGTERM drain what the middleware already holds and close the bag cleanly.
+Log time (and publish time) is the receive time on the node clock: ``/clock`` when
+``use_sim_time`` is true, else the system time. (The middleware's source/reception timestamps are
+not used: rclpy 7.1.6's EventsExecutor fails on callbacks that take a MessageInfo.)
+Under a standard rclpy executor each callback also takes every further message the middleware
+holds (``Subscription.handle.take_message``), which multiplies the rate the node keeps up with;
+the EventsExecutor takes messages itself. SIGINT/SIGTERM drain what the middleware already
+holds and close the bag cleanly.
 """
 from __future__ import annotations
 
 import datetime
+import signal
 import sys
+import threading
 import time
 from typing import Dict, List, Optional
 
 import rclpy
 import yaml
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from ..ros_types import message_class
 from .writer import DEFAULT_CHUNK_SIZE, BagWriter
@@ -55,6 +62,20 @@ __all__ = ['Recorder', 'main']
 
 _IGNORED = ('/rosout', '/parameter_events')
 _DRAIN_LIMIT = 10000  # messages taken per callback before the executor gets control back
+
+
+def _take(subscription) -> Optional[bytes]:
+    """The next serialized message the middleware holds for a raw subscription, or None.
+
+    This is the call rclpy's own executors make; any failure (context already shut down,
+    handle destroyed) just means there is nothing more to take.
+    """
+    try:
+        with subscription.handle:
+            taken = subscription.handle.take_message(subscription.msg_type, True)
+    except Exception:  # noqa: BLE001
+        return None
+    return None if taken is None else taken[0]
 
 
 class _Topic:
@@ -116,7 +137,6 @@ class Recorder(Node):
         if depth < 0:
             raise ValueError(f"'depth' must be >= 0, got {depth}")
         self._depth = depth
-        self._sim_time = bool(self.get_parameter('use_sim_time').value)
         run_parameters = self._run_parameters(str(self.get_parameter('run_parameters').value))
 
         self._topics: Dict[str, _Topic] = {}
@@ -200,31 +220,22 @@ class Recorder(Node):
         if offers:
             self._add_topic(topic, offers)
         writer = self.writer
-        use_sim_time = self._sim_time
         clock = self.get_clock()
 
-        def on_message(data, info, topic=topic):
+        def on_message(data, topic=topic):
             if not topic.added:
                 self._add_topic(topic, self.get_publishers_info_by_topic(topic.name))
-            handle_one(data, info)
-            sub = topic.subscription
-            try:
-                with sub.handle:
-                    for _ in range(_DRAIN_LIMIT):
-                        taken = sub.handle.take_message(sub.msg_type, True)
-                        if taken is None:
-                            break
-                        handle_one(*taken)
-            except Exception:  # noqa: BLE001 - draining is an optimisation only
-                pass
+            handle_one(data)
+            if not isinstance(self.executor, Executor):
+                return  # the EventsExecutor takes messages itself: draining would break it
+            for _ in range(_DRAIN_LIMIT):
+                taken = _take(topic.subscription)
+                if taken is None:
+                    return
+                handle_one(taken)
 
-        def handle_one(data, info, name=topic.name):
-            if use_sim_time:
-                log_time = clock.now().nanoseconds
-            else:
-                log_time = info.get('received_timestamp') or time.time_ns()
-            writer.write(name, data, log_time, info.get('source_timestamp') or log_time,
-                         info.get('publication_sequence_number') or 0)
+        def handle_one(data, name=topic.name):
+            writer.write(name, data, clock.now().nanoseconds)
 
         topic.handle = handle_one
         topic.subscription = self.create_subscription(
@@ -264,25 +275,22 @@ class Recorder(Node):
         self.writer.maybe_sync()
 
     # --------------------------------------------------------------------- closing
-    def drain(self) -> int:
-        """Take and write every message the middleware already holds; returns the number."""
+    def drain(self, timeout: float = 2.0) -> int:
+        """Take and write the messages the middleware already holds (for at most ``timeout``
+        seconds, in case publishers keep going); returns how many."""
         taken_total = 0
+        deadline = time.monotonic() + timeout
         for topic in self._topics.values():
-            sub = topic.subscription
-            if not sub:
+            if not topic.subscription:
                 continue
-            try:
-                with sub.handle:
-                    while True:
-                        taken = sub.handle.take_message(sub.msg_type, True)
-                        if taken is None:
-                            break
-                        if not topic.added:
-                            self._add_topic(topic, [])
-                        topic.handle(*taken)
-                        taken_total += 1
-            except Exception:  # noqa: BLE001 - best effort at shutdown
-                continue
+            while time.monotonic() < deadline:
+                taken = _take(topic.subscription)
+                if taken is None:
+                    break
+                if not topic.added:
+                    self._add_topic(topic, [])
+                topic.handle(taken)
+                taken_total += 1
         return taken_total
 
     def close(self) -> None:
@@ -290,13 +298,13 @@ class Recorder(Node):
         if self._closed:
             return
         self._closed = True
-        self.drain()
+        drained = self.drain()
         for topic in self._topics.values():
             if topic.type_name and not topic.added and topic.subscription:
                 self._add_topic(topic, [])
         self.writer.close()
         text = (f'closed {self.writer.directory}: {self.writer.message_count} messages on '
-                f'{len(self.writer.topics)} topics')
+                f'{len(self.writer.topics)} topics ({drained} taken while closing)')
         if self.context.ok():
             self.get_logger().info(text)
         else:  # after SIGINT the context is shut down and /rosout is gone
@@ -308,13 +316,25 @@ class Recorder(Node):
 
 
 def main(args=None) -> int:
-    """Entry point of ``ros2 run improper_mixer recorder``."""
-    rclpy.init(args=args)
+    """Entry point of ``ros2 run improper_mixer recorder``.
+
+    SIGINT and SIGTERM stop the spin loop but keep the ROS context alive (rclpy's own handlers
+    would shut it down first), so that :meth:`Recorder.close` can still take what the
+    middleware already received before finishing the bag.
+    """
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
     recorder = None
+    executor = None
     code = 0
     try:
         recorder = Recorder()
-        rclpy.spin(recorder)
+        executor = SingleThreadedExecutor()
+        executor.add_node(recorder)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, FileExistsError, NotADirectoryError) as exc:
@@ -322,8 +342,14 @@ def main(args=None) -> int:
         code = 2
     finally:
         if recorder is not None:
-            recorder.destroy_node()
+            if executor is not None:
+                executor.remove_node(recorder)
+            recorder.destroy_node()  # drains and closes the bag
+        if executor is not None:
+            executor.shutdown()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return code
 
 

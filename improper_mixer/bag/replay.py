@@ -4,8 +4,8 @@
 
 Each recorded message is published as recorded (the serialized bytes, ``Publisher.publish``
 accepts ``bytes``) on its topic, with its type and a QoS derived from the recorded offers:
-reliability and durability as offered, depth as offered (1 for latched topics whose depth was
-not recorded) and at least ``--depth`` for volatile topics so that fast replay drops nothing.
+reliability and durability as offered, depth as offered but at least ``--depth`` so that fast
+replay drops nothing.
 Message ``k`` is sent ``(t_k - t_0) / R`` seconds after the start (``t`` = log time); ``--rate 0``
 or ``--as-fast-as-possible`` removes the waiting. ``/clock`` (rosgraph_msgs/msg/Clock) carries the
 bag time: before every message whose time advanced it, and at ``--clock-rate`` Hz while waiting,
@@ -37,7 +37,12 @@ CLOCK_TOPIC = '/clock'
 
 
 def replay_qos(topic: TopicInfo, min_depth: int = 1000) -> QoSProfile:
-    """Publisher QoS for a recorded topic (see the module docstring)."""
+    """Publisher QoS for a recorded topic: the offered reliability and durability.
+
+    The depth is the recorded one but at least ``min_depth``, also for latched
+    (transient_local) topics: fast replay then loses nothing, at the price that a subscriber
+    joining late receives up to ``depth`` past samples of a latched topic instead of one.
+    """
     offers = topic.offered_qos_profiles or []
     best_effort = any(str(o.get('reliability', '')).lower() == 'best_effort' for o in offers)
     transient = bool(offers) and all(
@@ -45,12 +50,8 @@ def replay_qos(topic: TopicInfo, min_depth: int = 1000) -> QoSProfile:
     depths = [int(o.get('depth', 0) or 0) for o in offers
               if str(o.get('history', '')).lower() == 'keep_last']
     depth = max(depths) if depths and min(depths) > 0 else 0
-    if transient:
-        depth = depth or 1
-    else:
-        depth = max(depth, int(min_depth))
     return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=depth,
+        history=HistoryPolicy.KEEP_LAST, depth=max(depth, int(min_depth), 1),
         reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if transient else DurabilityPolicy.VOLATILE)
 
@@ -67,7 +68,7 @@ class Replay(Node):
     clock : bool
         Publish ``/clock`` from the bag's times (off when ``/clock`` itself is replayed).
     depth : int
-        Minimum publisher depth of volatile topics.
+        Minimum publisher depth (see :func:`replay_qos`).
 
     Raises
     ------
@@ -171,7 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--clock-rate', type=float, default=40.0,
                         help='/clock rate while waiting for the next message (Hz)')
     parser.add_argument('--depth', type=int, default=1000,
-                        help='minimum publisher depth of volatile topics')
+                        help='minimum publisher depth (history kept for reliable delivery)')
     parser.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='SECONDS',
                         help='first wait (at most SECONDS) until every topic has a subscriber')
     parser.add_argument('--delay', type=float, default=0.0, metavar='SECONDS',

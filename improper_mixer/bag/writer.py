@@ -5,8 +5,9 @@ the directory's basename, as ``ros2 bag record -s mcap`` writes it:
 
 * MCAP profile ``ros2``; one schema per type with encoding ``ros2msg`` whose text is the type's
   ``.msg`` file followed by every nested dependency, each after a line of 80 ``=`` and
-  ``MSG: pkg/msg/Type`` (what rosbag2_storage_mcap writes); message encoding ``cdr`` (the bytes
-  of ``rclpy.serialization.serialize_message``).
+  ``MSG: pkg/msg/Type`` (what rosbag2_storage_mcap writes); message encoding ``cdr``: the
+  payload of a raw subscription, or :func:`serialize` of a message (not the bare
+  ``serialize_message`` buffer, see there).
 * each channel carries the metadata ``offered_qos_profiles`` (a YAML list) and
   ``topic_type_hash``; ``metadata.yaml`` holds the *same* QoS list, because rosbags matches the
   two and silently yields no message when they differ.
@@ -183,15 +184,17 @@ def _cdr_struct_end(msg, pos: int, pads: list) -> int:
 
 
 def serialize(msg) -> bytes:
-    """CDR bytes of a message exactly as they travel on the wire.
+    """CDR bytes of a message as a subscriber in another process receives them.
 
     ``rclpy.serialization.serialize_message`` returns a buffer of the middleware's *estimated*
     size whose alignment padding is uninitialised memory: for a JointState whose last
     sequences are empty it ends with a few bytes of garbage. rclpy and mcap_ros2 ignore them,
     rosbags rejects the message (``CDR message size mismatch``), and equal messages give
-    different bytes. This computes the exact XCDR1 layout, cuts the buffer at its end and zeroes
-    the padding (what the middleware sends); the result is kept only if it deserializes to an
-    equal message, else (wstring, long double, NaN fields) the buffer is returned as is.
+    different bytes. This computes the exact XCDR1 layout, zeroes the padding and ends the
+    buffer at the next multiple of 4, exactly the payload a raw subscription in another process
+    gets (and the recorder stores; in-process delivery omits the final padding). The result is
+    kept only if it deserializes to an equal message, else (wstring, long double, NaN fields)
+    the middleware's buffer is returned as is.
     """
     from rclpy.serialization import deserialize_message, serialize_message
     data = serialize_message(msg)
@@ -202,7 +205,7 @@ def serialize(msg) -> bytes:
         return data
     if exact > len(data):
         return data
-    out = bytearray(data[:exact])
+    out = bytearray(data[:exact]) + bytes(-exact % 4)
     out[2:4] = b'\x00\x00'  # encapsulation options
     for begin, end in pads:
         out[4 + begin:4 + end] = bytes(end - begin)
@@ -406,7 +409,8 @@ class BagWriter:
     --------
     >>> with BagWriter('bags/run1', metadata={'seed': 3}) as bag:          # doctest: +SKIP
     ...     bag.add_topic('/x', 'std_msgs/msg/String', QoSProfile(depth=10))
-    ...     bag.write('/x', serialize_message(String(data='hi')), time.time_ns())
+    ...     bag.write('/x', raw_bytes, time.time_ns())       # e.g. from a raw subscription
+    ...     bag.write_message('/x', String(data='hi'), time.time_ns())
     """
 
     def __init__(self, directory, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
@@ -500,7 +504,7 @@ class BagWriter:
         topic : str
             A topic declared with :meth:`add_topic`.
         data : bytes
-            CDR bytes (``serialize_message`` or a raw subscription's payload).
+            CDR bytes: a raw subscription's payload or :func:`serialize` of a message.
         log_time_ns : int
             Receive time in nanoseconds (the bag's time axis).
         publish_time_ns : int, optional
