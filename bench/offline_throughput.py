@@ -8,6 +8,8 @@ same process and run:
   realistic batch (the paper's GradEst: 20 trials x #runs 10 x #rollouts 10 = 2000 episodes of
   lt = 30 ticks per iteration), learner planning and updates included;
 * ``rollout_only``: the same, counting only the time inside :func:`improper_mixer.rollout.rollout`;
+
+(every figure is the best repetition over interleaved rounds: the machine may be shared)
 * ``bare``: ``plant.step`` on the same batch size with fresh uniform noise from one numpy
   Generator each tick (a reset every lt ticks with fresh start noise) and the neutral action: the
   price of the plant model alone;
@@ -40,35 +42,34 @@ from improper_mixer.experiments import Experiment  # noqa: E402
 
 
 def _timeit(fn, seconds, min_reps=3):
-    """Run fn() repeatedly for about ``seconds``; return (total units, elapsed) of the best half.
+    """Run fn() repeatedly for about ``seconds``; return the best rate (units per second).
 
-    ``fn`` returns the number of plant steps it made. The machine may be shared, so the rate is
-    taken over the faster half of the repetitions (less sensitive to other processes' bursts).
+    ``fn`` returns the number of plant steps it made. The machine may be shared: the best
+    repetition is the one least disturbed by other processes (see also ``--rounds``).
     """
     fn()  # warm-up
-    rates, units, times = [], [], []
+    best = 0.0
     start = time.perf_counter()
-    while len(rates) < min_reps or time.perf_counter() - start < seconds:
+    reps = 0
+    while reps < min_reps or time.perf_counter() - start < seconds:
         t0 = time.perf_counter()
         n = fn()
-        dt = time.perf_counter() - t0
-        units.append(n)
-        times.append(dt)
-        rates.append(n / dt)
-    order = np.argsort(rates)[::-1][:max(1, len(rates) // 2)]
-    return float(np.sum(np.asarray(units)[order]) / np.sum(np.asarray(times)[order]))
+        best = max(best, n / (time.perf_counter() - t0))
+        reps += 1
+    return best
 
 
 def bench_rollout(exp: Experiment, trials: int, seconds: float):
+    """(iterate rate, rollout-only rate, batch): best single iterations, learners included or not."""
     learners = [exp.learner(t) for t in range(trials)]
     runner = exp.runner(trials)
-    inner = {'t': 0.0}
     orig = rollout_mod.rollout
+    inner = []
 
     def timed(*a, **k):
         t0 = time.perf_counter()
         out = orig(*a, **k)
-        inner['t'] += time.perf_counter() - t0
+        inner.append(out.steps / (time.perf_counter() - t0))
         return out
 
     def one():
@@ -76,20 +77,13 @@ def bench_rollout(exp: Experiment, trials: int, seconds: float):
         runner.iterate(learners)
         return runner.env_steps - before
 
-    full = _timeit(one, seconds)
-    # time spent inside rollout() only (same iterations, patched module function)
     rollout_mod.rollout = timed
     try:
-        inner['t'] = 0.0
-        steps0 = runner.env_steps
-        t_end = time.perf_counter() + seconds / 2
-        while time.perf_counter() < t_end:
-            runner.iterate(learners)
-        only = (runner.env_steps - steps0) / inner['t']
+        full = _timeit(one, seconds)
     finally:
         rollout_mod.rollout = orig
     batch = sum(lr.episodes_per_update for lr in learners)
-    return full, only, batch
+    return full, max(inner), batch
 
 
 def bench_bare(exp: Experiment, batch: int, seconds: float, with_controllers: bool):
@@ -143,7 +137,8 @@ def main(argv=None):
                     help='comma-separated experiment names (plants whose model is missing are skipped)')
     ap.add_argument('--trials', type=int, default=20, help='trials in the batch (x episodes per update)')
     ap.add_argument('--estimator', default=None, help='estimator of the measured learners (default: paper)')
-    ap.add_argument('--seconds', type=float, default=4.0, help='measuring time per figure')
+    ap.add_argument('--seconds', type=float, default=6.0, help='measuring time per figure')
+    ap.add_argument('--rounds', type=int, default=3, help='interleaved measuring rounds (best is kept)')
     ap.add_argument('--json', action='store_true', help='print one JSON object as the last line')
     args = ap.parse_args(argv)
     out = {'figures': {}, 'ratios': {}, 'targets': {'rollout_over_bare': 0.5, 'rollout_over_gym_loop': 20.0},
@@ -155,15 +150,19 @@ def main(argv=None):
             out['skipped'][name] = f'plant model not available: {exc}'
             print(f'{name}: skipped ({exc})')
             continue
-        full, only, batch = bench_rollout(exp, args.trials, args.seconds)
-        bare = bench_bare(exp, batch, args.seconds, with_controllers=False)
-        bare_c = bench_bare(exp, batch, args.seconds, with_controllers=True)
+        full = only = bare = bare_c = gym_rate = 0.0
+        for _ in range(args.rounds):  # interleaved, best of each: robust to other processes' bursts
+            fr, on, batch = bench_rollout(exp, args.trials, args.seconds / args.rounds)
+            full, only = max(full, fr), max(only, on)
+            bare = max(bare, bench_bare(exp, batch, args.seconds / args.rounds, with_controllers=False))
+            bare_c = max(bare_c, bench_bare(exp, batch, args.seconds / args.rounds, with_controllers=True))
+            if exp.spec.kind == 'cartpole':
+                gym_rate = max(gym_rate, bench_gym(args.seconds / args.rounds))
         f = {'batch': batch, 'episode_length': exp.episode_length, 'controllers': len(exp.controllers),
              'rollout': full, 'rollout_only': only, 'bare': bare, 'bare_controllers': bare_c}
         r = {'rollout_over_bare': full / bare, 'rollout_only_over_bare': only / bare,
              'rollout_over_bare_controllers': full / bare_c}
         if exp.spec.kind == 'cartpole':
-            gym_rate = bench_gym(args.seconds)
             f['gym_loop'] = gym_rate
             r['rollout_over_gym_loop'] = full / gym_rate
         out['figures'][name] = f

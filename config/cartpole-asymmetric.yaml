@@ -3,7 +3,9 @@
 /**:
   ros__parameters:   # shared by every node: the simulator's noise blocks follow them too
     seed: 0
-    episode_length: 30        # lt, ticks per episode
+    # lt = 200 and gamma = 0.995, not the paper's 30 and 0.9: in 30 ticks (0.6 s) no gain drops
+    # the pole, and the learner runs to the wrong corner (see README, Results).
+    episode_length: 200       # lt, ticks per episode
 /**/plant:
   ros__parameters:
     plant: cartpole
@@ -17,7 +19,7 @@
     rescale: 10.0             # the cartpole appendix: g <- 10 g / ||g||
     runs: 10
     rollouts: 10
-    gamma: 0.9
+    gamma: 0.995
 /**/k_opt:
   ros__parameters:
     kind: linear_feedback

@@ -116,19 +116,17 @@ class GradEst(GradientEstimator):
         u = unit_sphere(rng, self.runs, m)
         self._u = u
         signs = (1.0, -1.0) if self.two_sided else (1.0,)
-        thetas, keys = [], []
-        key = 0
-        for i in range(self.runs):
-            for s_idx, s in enumerate(signs):
-                for l in range(self.rollouts):
-                    thetas.append(theta + s * self.alpha * u[i])
-                    if self.common_random_numbers:
-                        # rollout l of +u and -u share a key; distinct across runs and rollouts
-                        keys.append((i * self.rollouts) + l)
-                    else:
-                        keys.append(key)
-                    key += 1
-        return np.array(thetas), np.array(keys, dtype=np.int64)
+        ns, r = len(signs), self.rollouts
+        # run i, sign s, rollout l plays theta + s*alpha*u_i (episode order: run, sign, rollout)
+        steps = np.stack([s * self.alpha * u for s in signs], axis=1)  # (runs, signs, M)
+        thetas = (theta + steps)[:, :, None, :].repeat(r, axis=2).reshape(-1, m)
+        if self.common_random_numbers:
+            # rollout l of +u and -u share a key; keys differ across runs and rollouts
+            keys = np.broadcast_to(np.arange(self.runs)[:, None, None] * r + np.arange(r)[None, None, :],
+                                   (self.runs, ns, r)).reshape(-1).astype(np.int64)
+        else:
+            keys = np.arange(self.runs * ns * r, dtype=np.int64)
+        return thetas, keys
 
     def gradient(self, theta, plans, results, gamma):
         m = len(theta)

@@ -246,7 +246,8 @@ class SoftmaxPG(_PlannedLearner):
         thetas, keys = self.estimator.plan(self.theta, self.rng)
         base = self.next_key
         self.next_key += int(keys.max()) + 1 if keys.size else 0
-        return [RolloutPlan(thetas[i], softmax(thetas[i]), base + int(keys[i]), i) for i in range(len(thetas))]
+        probs = softmax(thetas)  # one call for every episode of the iteration (same floats per row)
+        return [RolloutPlan(thetas[i], probs[i], base + int(keys[i]), i) for i in range(len(thetas))]
 
     def _update(self):
         g = self.estimator.gradient(self.theta, self._plan, self._results, self.gamma)

@@ -17,14 +17,45 @@ Modes
     or not).
 
 Faults (fail safe, say what happened, lose no learning)
-    A controller whose command for the tick does not come within its ``timeout`` (or is NaN/inf
-    or beyond ``command_limit``) is masked; the tick's controller is drawn among the live ones with
-    renormalised weights, and the learner is told which were available (the score estimator uses
-    the renormalised probabilities). With none live the mixer sends the safe command (a default
-    constructed message of ``command_type``: zero force, or an empty service vector). A
-    ``lock_topic`` (std_msgs/Bool) true, or silent for longer than ``lock_timeout`` when that is
-    > 0, forces the safe command and pauses learning; the interrupted episode is replayed on
-    unlock. The learner state is checkpointed atomically after every update (``resume``).
+    Dead or stale controller. In lockstep a controller's ``timeout`` is wall time (the steady
+    clock, not sim time) from the moment the mixer received the tick's state: if the selected
+    controller's command for that stamp has not come by then, the controller is masked (counted in
+    ``missed_ticks``, ERROR in /diagnostics) and the tick is redrawn among the controllers still
+    live, with softmax renormalised over them (the redraw rescales the tick's uniform to its CDF
+    interval, so it follows the renormalised distribution exactly and draws nothing from the
+    stream). The deadline is not restarted by a redraw. Later ticks draw among the live ones only;
+    the learner is told which controllers were available at every tick (the score estimator uses
+    the renormalised probabilities). A masked controller is live again with its next valid command
+    (a restarted process answers the next state). A controller is only found dead when it is
+    selected. In ``realtime`` mode the timeout is the age of its latest command on the node clock
+    (sim time under ``use_sim_time``).
+    Bad commands. A command with a NaN/inf value or one beyond ``command_limit`` (every float in
+    the message, inside arrays of messages too) is never forwarded: it is counted (``rejected`` in
+    /diagnostics, ``rejected_commands`` in the result), the controller is WARN while its latest
+    command is bad, and the tick is redrawn among the others as above (the controller itself is
+    not masked: it is drawn again on later ticks).
+    No controller live. Then the mixer sends the safe command (a default-constructed
+    ``command_type``: zero force, or an empty service vector), stamped with the plant's newest
+    state, never a stale controller command, and learning pauses (phase ``stalled``, ERROR): in
+    lockstep the newest state gets the safe command at most every 20 ms, so the plant idles. The
+    first valid command replays the interrupted episode from its start (same plan).
+    Lock. ``lock_topic`` (std_msgs/Bool) true, or silent for longer than ``lock_timeout`` when that
+    is > 0 (dead-man, locked from the start until the first message), takes effect as the message
+    arrives: only safe commands (paced as above), learning paused; on unlock the interrupted
+    episode is replayed.
+    Plant. No state or reward for ``plant_timeout`` s while the mixer waits for one stops the node
+    with an error and exit code 3, forwarding nothing more. A reset that fails or does not answer
+    within ``reset_timeout`` is retried ``reset_retries`` times, then the same. A reset answered
+    whose state never comes (lost to discovery at start-up) counts as a failed attempt; a forwarded
+    command without its reward after RESEND_S is published again (the plant ignores repeats).
+    Configuration. A bad parameter, an unreadable parameters file, or an input topic published
+    with another type than ``command_type`` stops the node with one error line naming the
+    parameter and what is allowed, exit code 2, before anything is sent. The node starts learning
+    when every input has a publisher, the reset service is up and (lockstep) the state topic and the
+    output are matched, on two polls 0.2 s apart.
+    Crash. The learner state is checkpointed atomically after every update (``checkpoint_path``;
+    the file is always complete JSON); ``resume: true`` continues from it, losing at most the
+    interrupted iteration.
 """
 from __future__ import annotations
 
@@ -62,7 +93,7 @@ from .scenarios import MIXER_DEFAULTS, learner_from_params
 RESEND_S = 1.0
 
 EXTRA_DEFAULTS = {'command_limit': 0.0, 'lock_topic': '', 'lock_timeout': 0.0, 'plant_timeout': 5.0,
-                  'executor': 'events'}
+                  'executor': 'events', 'wait_for_observers': 0}
 
 
 def atomic_write_json(path: str, data) -> None:
@@ -208,6 +239,7 @@ class MixerNode(Node):
             values[f'inputs.{n}.topic'] = self._declare(f'inputs.{n}.topic', f'{n}/command')
             values[f'inputs.{n}.timeout'] = self._declare(f'inputs.{n}.timeout', 0.5)
         self.executor_kind = values.pop('executor')
+        self.wait_for_observers = int(values.pop('wait_for_observers'))
         return values
 
     def _declare(self, key, default):
@@ -251,6 +283,9 @@ class MixerNode(Node):
                 missing.append(f'a publisher on {self.sub_state.topic_name}')
             if not self.pub_cmd.get_subscription_count():
                 missing.append(f'a subscriber on {self.pub_cmd.topic_name}')
+        if self.pub_selected.get_subscription_count() < self.wait_for_observers:
+            # a recorder: without it the bag would miss the first ticks
+            missing.append(f'{self.wait_for_observers} subscriber(s) on {self.pub_selected.topic_name}')
         self._missing = missing
         return not missing
 
@@ -269,7 +304,7 @@ class MixerNode(Node):
         self.pending_state = None
         if self.reset_client is None:
             self.phase = 'running'
-            self.last_plant_rx = self.steady.now().nanoseconds  # plant_timeout runs from here
+            self.last_plant_rx = time.monotonic_ns()  # plant_timeout runs from here
             return
         self.phase = 'resetting'
         self.reset_attempts = 0
@@ -277,7 +312,7 @@ class MixerNode(Node):
 
     def _call_reset(self):
         self.reset_attempts += 1
-        self.reset_t0 = self.steady.now().nanoseconds
+        self.reset_t0 = time.monotonic_ns()
         self.reset_future = self.reset_client.call_async(Trigger.Request())
         self.reset_future.add_done_callback(self._on_reset)
 
@@ -295,7 +330,7 @@ class MixerNode(Node):
             return self._retry_reset()
         fields = dict(kv.split('=', 1) for kv in resp.message.split() if '=' in kv)
         self.start_stamp = int(fields.get('stamp_ns', -1))
-        self.last_plant_rx = self.steady.now().nanoseconds
+        self.last_plant_rx = time.monotonic_ns()
         self.phase = 'running'
         if self.pending_state is not None and self.pending_state >= self.start_stamp:
             s, self.pending_state = self.pending_state, None
@@ -311,7 +346,7 @@ class MixerNode(Node):
 
     def _on_state(self, msg):
         s = stamp_ns(msg.header.stamp) if hasattr(msg, 'header') else 0
-        self.last_plant_rx = self.steady.now().nanoseconds
+        self.last_plant_rx = time.monotonic_ns()
         self.last_state_stamp = max(self.last_state_stamp, s)
         if self.cfg.mode != 'lockstep':
             return
@@ -330,7 +365,7 @@ class MixerNode(Node):
     def _begin_tick(self, s):
         self.tick_stamp = s
         self.forwarded = False
-        self.tick_t0 = self.steady.now().nanoseconds
+        self.tick_t0 = time.monotonic_ns()
         self.selected = self.player.select(~self.dead)
         self._after_selection()
 
@@ -392,7 +427,7 @@ class MixerNode(Node):
             self.awaiting_reward = True
 
     def _sent(self, msg):
-        self.sent_cmd, self.sent_t0, self.resends = msg, self.steady.now().nanoseconds, 0
+        self.sent_cmd, self.sent_t0, self.resends = msg, time.monotonic_ns(), 0
 
     def _on_command(self, i, msg):
         s = stamp_ns(msg.header.stamp) if self.stamped else 0
@@ -407,7 +442,7 @@ class MixerNode(Node):
             self.latest[i] = (s, msg)
             self.reject_reason[i] = ''
             self.received[i] += 1
-            self.last_rx[i] = self.steady.now().nanoseconds
+            self.last_rx[i] = time.monotonic_ns()
             self.last_rx_node[i] = self.get_clock().now().nanoseconds
             if self.dead[i]:
                 self.get_logger().info(f'controller {self.names[i]!r} is back')
@@ -420,7 +455,7 @@ class MixerNode(Node):
             self._try_forward()
 
     def _on_reward(self, msg):
-        self.last_plant_rx = self.steady.now().nanoseconds
+        self.last_plant_rx = time.monotonic_ns()
         reward = float(msg.position[0])
         terminated = len(msg.position) > 1 and msg.position[1] > 0.5
         if self.cfg.mode == 'realtime':
@@ -485,7 +520,7 @@ class MixerNode(Node):
 
     # -- safety: watchdog, lock ------------------------------------------------------------------
     def _watchdog(self):
-        now = self.steady.now().nanoseconds
+        now = time.monotonic_ns()
         if self.phase == 'waiting':
             self._graph_polls += 1
             if self._graph_polls % 10 == 0:  # every 0.2 s
@@ -562,7 +597,7 @@ class MixerNode(Node):
         return False
 
     def _on_lock(self, msg):
-        self.last_lock_rx = self.steady.now().nanoseconds
+        self.last_lock_rx = time.monotonic_ns()
         self.locked = bool(msg.data)
         self._check_lock(self.last_lock_rx)  # at once: no forwarded command after a lock arrived
 
@@ -584,7 +619,7 @@ class MixerNode(Node):
             f'{np.array2string(self.learner.probabilities, precision=3)} mean return {record.mean_return:.3f}')
 
     def _publish_diagnostics(self):
-        now = self.steady.now().nanoseconds
+        now = time.monotonic_ns()
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         for i, n in enumerate(self.names):

@@ -99,27 +99,41 @@ def rollout(plant: BatchPlant, controllers, probabilities, episode_length: int, 
     sampled = np.zeros((episode_length, b), dtype=bool)
     lengths = np.zeros(b, dtype=np.int64)
     chosen = np.zeros(b, dtype=np.int64)
-    masks = ()
+    groups = mask = None
     for t in range(episode_length):
         if t % dwell_ticks == 0:
             chosen = drawn[:, t // dwell_ticks]
             sampled[t] = alive
-            masks = None
-        acts = [c.act(states) for c in controllers]
+            groups = mask = None
         if m == 1:
-            action = acts[0]
+            action = controllers[0].act(states)
+        elif m == 2:
+            # Both controllers on the whole batch, then each row takes its chosen one's action
+            # (a selection: the values are copied unchanged, as stacking and indexing did).
+            if mask is None:
+                mask = chosen == 0
+            a0, a1 = controllers[0].act(states), controllers[1].act(states)
+            if np.shape(a0) != np.shape(a1):
+                raise ValueError(f'controllers returned actions of shapes {np.shape(a0)} and {np.shape(a1)}')
+            action = np.where(mask.reshape((b,) + (1,) * (np.ndim(a0) - 1)), a0, a1)
         else:
-            if masks is None:  # chosen == k, shaped to broadcast over the action entries
-                shape = (b,) + (1,) * (np.ndim(acts[0]) - 1)
-                masks = [(chosen == k).reshape(shape) for k in range(m - 1)]
-            # Pick each environment's controller's action (a selection: the values are copied
-            # unchanged, exactly what stacking and fancy-indexing gave).
-            action = acts[m - 1]
-            for k in range(m - 2, -1, -1):
-                if np.shape(acts[k]) != np.shape(action):
-                    raise ValueError(f'controller {controllers[k].name!r} returned actions of shape '
-                                     f'{np.shape(acts[k])}, others {np.shape(action)}')
-                action = np.where(masks[k], acts[k], action)
+            # Three or more: each controller acts only on the rows that apply it. A controller's
+            # row does not depend on the batch it is computed in (the Controller protocol of
+            # plant.py), so these are the same actions as computing every controller on the whole
+            # batch and picking, at a fraction of the cost of the expensive ones.
+            if groups is None:
+                groups = [(k, np.flatnonzero(chosen == k)) for k in range(m)]
+                groups = [(k, rows) for k, rows in groups if rows.size]
+            if len(groups) <= 1:
+                action = controllers[groups[0][0] if groups else 0].act(states)
+            else:
+                parts = [(rows, controllers[k].act(states[rows])) for k, rows in groups]
+                shapes = {np.shape(a)[1:] for _, a in parts}
+                if len(shapes) != 1:
+                    raise ValueError(f'controllers returned actions of different shapes {sorted(shapes)}')
+                action = np.empty((b,) + shapes.pop(), dtype=np.result_type(*[a for _, a in parts]))
+                for rows, a in parts:
+                    action[rows] = a
         states, r, term = plant.step(action, plant_noise[:, d0 + t * d:d0 + (t + 1) * d])
         r = np.where(alive, r, 0.0)
         ret, discount = accumulate_return(ret, discount, r, gamma)

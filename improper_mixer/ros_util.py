@@ -56,7 +56,13 @@ def spin_nodes(nodes, executor=None, until=None) -> None:
     ok = (lambda: context.ok()) if context is not None else rclpy.ok
     try:
         while ok() and (until is None or not until()):
-            executor.spin_once(timeout_sec=0.1)
+            try:
+                executor.spin_once(timeout_sec=0.1)
+            except Exception:  # noqa: BLE001
+                # A callback that was already queued when SIGINT/SIGTERM shut the context down
+                # fails on its first rcl call; that is the shutdown, not an error.
+                if ok():
+                    raise
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -169,6 +169,8 @@ def build_plan(sc: scenarios.Scenario, args, result_path: str, bag_dir: str | No
                              f'got {ckind!r}')
         plan.append(NodeSpec(name, scenarios.CONTROLLER_EXECUTABLES[ckind], 'controller',
                              params_for(name, section, {'use_sim_time': True}), kind=ckind))
+    if bag_dir:  # start learning only once the recorder hears the mixer: the bag misses no tick
+        mixer = {**mixer, 'wait_for_observers': 1}
     plan.append(NodeSpec('mixer', 'mixer', 'mixer', params_for('mixer', sc.mixer, {'use_sim_time': True, **mixer})))
     return plan
 
@@ -554,6 +556,8 @@ def _parser():
     ap.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID for the graph (default: the environment\'s)')
     ap.add_argument('--timeout', type=float, default=0.0, help='fail after this many seconds (0: none)')
     ap.add_argument('--quiet', action='store_true', help='print only the final probabilities')
+    ap.add_argument('--no-evaluate', dest='evaluate', action='store_false',
+                    help="skip the offline evaluation of the learned mixture (falls table, delays, values)")
     return ap
 
 
@@ -614,6 +618,16 @@ def main(argv=None) -> int:
     if mixer_result is not None:
         result = summarize(sc, mixer_result, settings)
         result['complete'] = rc == 0
+        if args.evaluate and result['final_probabilities']:
+            # the experiment's own figures for the learned mixture (falls table, delays, values),
+            # computed offline with the run's episode length and discount
+            try:
+                from .experiments import evaluate_mixture
+                result['figures'] = evaluate_mixture(
+                    sc.name, result['final_probabilities'], int(result['seed'] or 0),
+                    episode_length=int(sc.mixer['episode_length']), gamma=float(sc.mixer['gamma']))
+            except Exception as exc:  # noqa: BLE001 - the run itself succeeded; say why there are no figures
+                result['figures'] = {'error': f'{type(exc).__name__}: {exc}'}
         (out / 'result.json').write_text(json.dumps(result, indent=1) + '\n')
         names = result['controllers']
         probs = ', '.join(f'{n}={p:.4f}' for n, p in zip(names, result['final_probabilities']))

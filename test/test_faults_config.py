@@ -18,8 +18,7 @@ import subprocess
 import time
 
 import numpy as np
-import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
@@ -169,6 +168,9 @@ numbers = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(
 @given(key=st.sampled_from(['command_limit', 'lock_timeout', 'plant_timeout', 'theta0', 'inputs.a.timeout',
                             'reset_retries', 'alpha', 'rescale', 'gamma']),
        value=numbers)
+@example(key='command_limit', value=float('nan'))  # once accepted, and then limited nothing
+@example(key='theta0', value=float('inf'))         # once accepted, a non-finite learner
+@example(key='command_limit', value=-1.0)
 def test_fault_parameters_property(key, value):
     """Accepted as a finite number in its range, or refused with the parameter's name."""
     try:

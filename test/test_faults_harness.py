@@ -294,7 +294,8 @@ class Probe:
 
     def publisher_gids(self, topic: str) -> set:
         """Endpoint GIDs of the publishers on ``topic`` (a restarted process has new ones)."""
-        return {bytes(i.endpoint_gid) for i in self.node.get_publishers_info_by_topic(self.node.resolve_topic_name(topic))}
+        infos = self.node.get_publishers_info_by_topic(self.node.resolve_topic_name(topic))
+        return {bytes(i.endpoint_gid) for i in infos}
 
     def wait_matched(self, topics, timeout: float = 30.0, graph: Graph | None = None) -> None:
         """Until every topic has a publisher the probe has discovered (its first messages are not lost)."""
