@@ -8,4 +8,8 @@ bash "$root/scripts/setup.sh"
 # shellcheck disable=SC1091
 . "$root/scripts/env.sh"
 cd "$root"
-exec improper-mixer-run "${1:-queues-lqf}" --out "$root/results/${1:-queues-lqf}" "${@:2}"
+# Fast graph settings (README, Results): the score estimator learns LQF within ~50k ticks.
+scenario="${1:-queues-lqf}"
+if [ $# -gt 0 ]; then shift; fi
+if [ $# -eq 0 ]; then set -- --estimator score --learning-rate 0.03 --episodes 10 --iterations 170; fi
+exec improper-mixer-run "$scenario" --out "$root/results/$scenario" "$@"

@@ -211,8 +211,14 @@ def test_no_live_controller_sends_only_the_safe_command_and_pauses_learning(ros_
         time.sleep(0.5)
         assert all(level(probe, n) == ERROR for n in names), [probe.diag(f'mixer: {n}') for n in names]
         iteration_stalled = probe.iteration()
+        old_gids = probe.publisher_gids(f'{names[0]}/command')
+        g['plant'].signal(signal.SIGSTOP)              # hold the loop until the probe sees the new process
         t_restart = time.monotonic()
         g.start(names[0])                               # only always_q1 comes back
+        probe.wait_for(lambda: probe.publisher_gids(f'{names[0]}/command') - old_gids, 30,
+                       f'the restarted {names[0]} on the graph', g)
+        time.sleep(0.3)
+        g['plant'].signal(signal.SIGCONT)
         rc = mixer.wait(60)
         assert rc == 0, g.logs()
         time.sleep(0.3)
