@@ -59,7 +59,6 @@ import numpy as np
 from . import exact, scenarios
 from .learners import make_learner
 from .plant import noise_stride
-from .policy import softmax
 from .rollout import OfflineRunner, rollout
 from .streams import PLANT, SELECTION, BlockStream
 

@@ -149,14 +149,6 @@ def build_plan(sc: scenarios.Scenario, args, result_path: str, bag_dir: str | No
         return p
 
     plan = []
-    if bag_dir:
-        rows = topic_table(sc, namespace_of(sc.name))
-        run_params = {'scenario': sc.name, 'scenario_file': str(sc.path), 'plant': sc.plant,
-                      'mixer': sc.mixer, 'controllers': dict(sc.controllers), 'overrides': sets,
-                      'cli': {k: v for k, v in vars(args).items() if k != 'set'}}
-        plan.append(NodeSpec('recorder', 'recorder', 'recorder', params_for('recorder', {}, {
-            'use_sim_time': True, 'bag': bag_dir, 'topics': [t for t, _ in rows],
-            'types': [ty for _, ty in rows], 'run_parameters': json.dumps(run_params, default=str)})))
     kind = sc.plant.get('plant')
     if kind not in scenarios.PLANT_EXECUTABLES:
         raise ValueError(f'{sc.path}: plant.plant must be one of {", ".join(scenarios.PLANT_EXECUTABLES)}, got {kind!r}')
@@ -172,6 +164,16 @@ def build_plan(sc: scenarios.Scenario, args, result_path: str, bag_dir: str | No
     if bag_dir:  # start learning only once the recorder hears the mixer: the bag misses no tick
         mixer = {**mixer, 'wait_for_observers': 1}
     plan.append(NodeSpec('mixer', 'mixer', 'mixer', params_for('mixer', sc.mixer, {'use_sim_time': True, **mixer})))
+    if bag_dir:  # the recorder starts first; its record of the run holds every node's effective parameters
+        rows = topic_table(sc, namespace_of(sc.name))
+        sections = {'plant': sc.plant, 'mixer': sc.mixer, **dict(sc.controllers)}
+        effective = {spec.name: {**sections.get(spec.name, {}), **spec.params} for spec in plan}
+        run_params = {'scenario': sc.name, 'scenario_file': str(sc.path), 'plant': effective['plant'],
+                      'mixer': effective['mixer'], 'controllers': {n: effective[n] for n in sc.controller_names},
+                      'overrides': sets, 'cli': {k: v for k, v in vars(args).items() if k != 'set'}}
+        plan.insert(0, NodeSpec('recorder', 'recorder', 'recorder', params_for('recorder', {}, {
+            'use_sim_time': True, 'bag': bag_dir, 'topics': [t for t, _ in rows],
+            'types': [ty for _, ty in rows], 'run_parameters': json.dumps(run_params, default=str)})))
     return plan
 
 
@@ -623,9 +625,10 @@ def main(argv=None) -> int:
             # computed offline with the run's episode length and discount
             try:
                 from .experiments import evaluate_mixture
+                mixer_params = {**sc.mixer, **next(p.params for p in plan if p.role == 'mixer')}
                 result['figures'] = evaluate_mixture(
                     sc.name, result['final_probabilities'], int(result['seed'] or 0),
-                    episode_length=int(sc.mixer['episode_length']), gamma=float(sc.mixer['gamma']))
+                    episode_length=int(mixer_params['episode_length']), gamma=float(mixer_params['gamma']))
             except Exception as exc:  # noqa: BLE001 - the run itself succeeded; say why there are no figures
                 result['figures'] = {'error': f'{type(exc).__name__}: {exc}'}
         (out / 'result.json').write_text(json.dumps(result, indent=1) + '\n')

@@ -7,7 +7,6 @@ import pytest
 from improper_mixer.exact import (FiniteMDP, TabularController, best_mixture, evaluate,
                                   mixture_policy, value, value_and_gradient)
 from improper_mixer.plant import BatchPlant, noise_stride
-from improper_mixer.policy import softmax
 from improper_mixer.rollout import rollout
 from improper_mixer.streams import PLANT, SELECTION, BlockStream
 from sim_nodes.finite_mdps import chain_controllers, chain_mdp
