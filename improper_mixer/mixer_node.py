@@ -705,6 +705,7 @@ class MixerNode(Node):
     def _finish(self):
         self.phase = 'finished'
         self.write_result()
+        self._publish_diagnostics()  # the final state, for whoever watches /diagnostics
         self.get_logger().info(f'finished {self.learner.iteration} updates: probabilities '
                                f'{np.array2string(self.learner.probabilities, precision=4)}')
         if not self.done.done():
@@ -716,6 +717,7 @@ class MixerNode(Node):
         self.exit_code = code
         self.phase = 'failed'
         self.write_result()
+        self._publish_diagnostics()
         if not self.done.done():
             self.done.set_result(False)
 

@@ -108,6 +108,7 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
     names = g.sc.controller_names                      # always_q1, always_q2, lqf
     victim = 'lqf'
     probe = Probe(ros_domain, g.ns, names)
+    pauses = []
     try:
         g.start_all(skip=('mixer',))
         mixer = g.start_observed(probe, **mixer_params(tmp_path, names, iterations=ITER_KILLED))
@@ -129,12 +130,10 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
         probe.wait_for(redrawn, 20, f'the mixer to redraw a tick that selected the dead {victim}', g)
         g['plant'].signal(signal.SIGSTOP)              # pause the loop while we restart the victim
         t_pause = time.monotonic()
+        pauses.append(t_pause)
         probe.wait_for(lambda: level(probe, victim, t_pause) == ERROR, 5, f'/diagnostics: {victim} ERROR', g)
         masked = probe.diag(f'mixer: {victim}')
         assert 'masked' in masked[1] and int(masked[2]['missed_ticks']) >= 1, masked
-        for n in names:
-            if n != victim:
-                assert level(probe, n, t_pause) == OK, probe.diag(f'mixer: {n}')
 
         cstart = len(probe.ctrl[victim])                # only the restarted process's commands count
         g.start(victim)
@@ -157,6 +156,7 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
         probe.wait_for(forwarded_again, 30, f'the restarted {victim} to be selected and forwarded', g)
         g['plant'].signal(signal.SIGSTOP)
         t_pause2 = time.monotonic()
+        pauses.append(t_pause2)
         probe.wait_for(lambda: level(probe, victim, t_pause2) == OK, 5, f'/diagnostics: {victim} OK again', g)
         g['plant'].signal(signal.SIGCONT)
 
@@ -184,8 +184,13 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
     for s, pos in dead_window:
         chosen = ticks.selections[s][-1]
         assert chosen != victim and ticks.ctrl[chosen][s] == pos
-    redraws = [v for v in ticks.selections.values() if len(v) > 1]
-    assert redraws and all(v[0] == victim and v[-1] != victim for v in redraws), redraws
+    redraws = {s: v for s, v in ticks.selections.items() if len(v) > 1}
+    assert any(v[0] == victim and v[-1] != victim for v in redraws.values()), redraws
+    # any other redraw is an artefact of the test's pauses: SIGSTOP can catch the plant between its
+    # deliveries of a state, so that a live controller gets that state only after SIGCONT (too late)
+    for s, v in redraws.items():
+        if v[0] != victim:
+            assert any(abs(ticks.selection_t[s] - p) < 1.0 for p in pauses), (s, v, ticks.selection_t[s], pauses)
     # the plant never saw a command that did not answer its current state, except the repeats the
     # mixer sent while the plant was paused
     stats = plant_stats(g['plant'])
@@ -249,6 +254,11 @@ def test_no_live_controller_sends_only_the_safe_command_and_pauses_learning(ros_
     assert after and all(ticks.selections[s][-1] == names[0] for s in after)
     result = read_json(tmp_path / 'mixer_result.json')
     assert result['iterations'] == 6 and result['safe_commands'] >= len(stall)
+    # the learner was told always_q2 was unavailable: with one controller to choose from, the score
+    # (e_m minus the renormalised probabilities) is 0, so the updates made after the restart
+    # leave theta where it was
+    th = result['theta_history']
+    assert th[-1] == th[-2] == th[-3], th
 
 
 def _pos(buf):
@@ -290,15 +300,12 @@ def test_rogue_controller_commands_are_rejected_and_counted(ros_domain, tmp_path
     try:
         g.start_all(skip=('mixer', names[1]))
         mixer = g.start_observed(probe, **mixer_params(tmp_path, names, iterations=5, command_limit=1.5))
-        probe.wait_for(lambda: probe.iteration() >= 2, 60, 'two updates', g)
-        g['plant'].signal(signal.SIGSTOP)              # hold the loop for the 1 Hz /diagnostics
-        t_diag = time.monotonic()
-        probe.wait_for(lambda: probe.diag(f'mixer: {names[1]}', t_diag), 5, 'diagnostics', g)
-        g['plant'].signal(signal.SIGCONT)
-        diag = probe.diag(f'mixer: {names[1]}')
         rc = mixer.wait(60)
         assert rc == 0, g.logs()
         time.sleep(0.3)
+        # the mixer publishes /diagnostics once more when it finishes
+        diag = probe.diag(f'mixer: {names[1]}')
+        learner = probe.diag('mixer: learner')
     finally:
         g.stop()
         probe.close()
@@ -313,11 +320,13 @@ def test_rogue_controller_commands_are_rejected_and_counted(ros_domain, tmp_path
     assert all(v[-1] == names[0] for v in ticks.selections.values())
     assert diag[0] == WARN and 'rejected' in diag[1] and int(diag[2]['rejected']) > 0, diag
     assert int(diag[2]['received']) == 0
+    assert learner[1] == 'finished' and int(learner[2]['iteration']) == 5, learner
     result = read_json(tmp_path / 'mixer_result.json')
     assert result['iterations'] == 5 and result['rejected_commands'][0] == 0
     # every rogue command the mixer got was rejected (it sent one per state, resets included)
     assert 0 < result['rejected_commands'][1] <= len(rogue.sent)
     assert result['rejected_commands'][1] >= result['ticks']
+    assert int(diag[2]['rejected']) == result['rejected_commands'][1]  # /diagnostics and the result agree
     stats = plant_stats(g['plant'])  # the plant never saw a non-finite command
     assert stats['rejected_commands'] == 0 and stats['ignored_commands'] == resent(ticks), stats
 

@@ -327,8 +327,10 @@ class Ticks:
             self.forwarded.setdefault(s, []).append((t, pos))
             self.order.append((t, s, pos))
         self.selections = {}  # stamp -> [name, ...] in the order the mixer published them
+        self.selection_t = {}  # stamp -> arrival time of its first selection
         for t, b in list(probe.selected):  # position = [index of the controller in the mixer's list]
             self.selections.setdefault(raw_stamp(b), []).append(self.names[int(raw_position(b)[0])])
+            self.selection_t.setdefault(raw_stamp(b), t)
         self.ctrl = {n: {} for n in probe.ctrl}
         self.ctrl_times = {n: [] for n in probe.ctrl}
         for n, items in probe.ctrl.items():
