@@ -181,11 +181,15 @@ class ScoreFunction(GradientEstimator):
         sampled = np.stack([np.asarray(r['sampled'], dtype=bool) if 'sampled' in r else sel[i] >= 0
                             for i, r in enumerate(results)]) & (sel >= 0)
         # score of each tick: e_m - pi (renormalised over the available controllers)
-        if all('available' in r for r in results):
-            avail = np.stack([np.asarray(r['available'], dtype=bool) for r in results])
+        if any('available' in r for r in results):
+            # episodes told without a mask had every controller available
+            avail = np.stack([np.asarray(r['available'], dtype=bool) if 'available' in r
+                              else np.ones((horizon, m), dtype=bool) for r in results])
             q = np.where(avail, p, 0.0)
             tot = q.sum(axis=-1, keepdims=True)
             q = np.divide(q, tot, out=np.zeros_like(q), where=tot > 0)
+            # fully available ticks keep pi itself (no renormalising rounding)
+            q = np.where(avail.all(axis=-1, keepdims=True), p, q)
         else:
             q = np.broadcast_to(p, (n, horizon, m))
         onehot = np.zeros((n, horizon, m))

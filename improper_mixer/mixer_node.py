@@ -60,7 +60,6 @@ Faults (fail safe, say what happened, lose no learning)
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import tempfile

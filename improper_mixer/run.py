@@ -397,14 +397,24 @@ class ProcessGraph:
             self.say(f'graph is up after {time.monotonic() - self.t0:.1f} s; started the mixer '
                      f'({mixer.params.get("iterations")} updates)')
             pos = 0
-            others = [n for n in names if n != 'mixer']
+            # A controller that dies does not stop the run: the mixer masks it and learns with the
+            # others (it is still reported, and makes the exit code non-zero, at the end). The plant
+            # and the recorder are essential.
+            controllers = [s.name for s in self.plan if s.role == 'controller']
+            essential = [n for n in names if n != 'mixer' and n not in controllers]
+            reported = set()
             while True:
                 mixer_rc = self.procs['mixer'].poll()
                 pos = self._echo_progress(pos)
                 if mixer_rc is not None:
                     break
-                if not self._check_alive(others):
+                if not self._check_alive(essential):
                     break
+                for n in controllers:
+                    rc_n = self.procs[n].poll()
+                    if rc_n is not None and n not in reported:
+                        reported.add(n)
+                        self.say(f'controller {n!r} exited with code {rc_n}; the mixer masks it and goes on')
                 if self._deadline_passed():
                     self.failures.append(('mixer', f'--timeout {self.timeout:.0f} s passed before the run finished'))
                     break
