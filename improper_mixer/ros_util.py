@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -40,32 +42,52 @@ def make_executor(kind: str | None = None, context=None):
     raise ValueError(f"executor must be 'events' or 'single', got {kind!r}")
 
 
+_stop_requested = False
+
+
+def _request_stop(signum, frame):  # noqa: ARG001 - signal handler signature
+    global _stop_requested
+    _stop_requested = True
+
+
 def spin_nodes(nodes, executor=None, until=None) -> None:
-    """Spin ``nodes`` on one executor until shutdown, or until ``until`` (a callable returning
-    True, or a Future that is done)."""
+    """Spin ``nodes`` on one executor until SIGINT/SIGTERM or shutdown, or until ``until`` (a
+    callable returning True, or a Future that is done).
+
+    While spinning, SIGINT and SIGTERM only set a flag that the loop checks between slices. rclpy's
+    own handler raises KeyboardInterrupt wherever the main thread is, and inside a callback called
+    from the EventsExecutor's C++ loop that surfaces as a pybind11 RuntimeError ("Unable to convert
+    call argument"), which made a cleanly stopped node exit non-zero.
+    """
+    global _stop_requested
     if not hasattr(executor, 'spin_once'):
         executor = make_executor(executor)
     for n in nodes:
         executor.add_node(n)
     if until is not None and hasattr(until, 'done'):
         until = until.done
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        _stop_requested = False
+        previous = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     # A spin_once loop, never executor.spin(): rclpy 7.1.6's EventsExecutor.spin() busy-waits
-    # (a core at 30-100 % while idle) and ignores the context's shutdown, so SIGINT could not stop
-    # it; its spin_once(timeout) blocks properly and returns on shutdown.
+    # (a core at 30-100 % while idle) and ignores the context's shutdown; spin_once(timeout) blocks
+    # properly and returns on shutdown.
     context = executor.context if hasattr(executor, 'context') else None
     ok = (lambda: context.ok()) if context is not None else rclpy.ok
     try:
-        while ok() and (until is None or not until()):
+        while ok() and not _stop_requested and (until is None or not until()):
             try:
                 executor.spin_once(timeout_sec=0.1)
             except Exception:  # noqa: BLE001
-                # A callback that was already queued when SIGINT/SIGTERM shut the context down
-                # fails on its first rcl call; that is the shutdown, not an error.
-                if ok():
+                # a callback queued when the context was shut down fails on its first rcl call
+                if ok() and not _stop_requested:
                     raise
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         for n in nodes:
             executor.remove_node(n)
         shutdown = getattr(executor, 'shutdown', None)
