@@ -24,23 +24,17 @@ import numpy as np
 import pytest
 
 from improper_mixer import estimators as est
-from improper_mixer.exact import FiniteMDP, TabularController, value_and_gradient
+from improper_mixer.exact import TabularController, value_and_gradient
 from improper_mixer.plant import noise_stride
 from improper_mixer.policy import softmax
 from improper_mixer.rollout import rollout
 from improper_mixer.streams import PLANT, SELECTION, BlockStream
+from mdp_helpers import random_mdp
 from sim_nodes.finite_mdps import chain_controllers, chain_mdp
 
 ALPHA = 1.0 / np.sqrt(10)  # the paper's alpha = 1/sqrt(#runs) with #runs = 10
 
 
-def random_mdp(seed, S, A, M, gamma):
-    rng = np.random.default_rng(seed)
-    P = rng.dirichlet(np.ones(S), size=(S, A))
-    r = rng.random((S, A))
-    mu = rng.dirichlet(np.ones(S))
-    K = rng.dirichlet(np.ones(A), size=(M, S))
-    return FiniteMDP(P, r, mu, gamma), K
 
 
 def problem(name):

@@ -9,21 +9,10 @@ from improper_mixer.exact import (FiniteMDP, TabularController, best_mixture, ev
 from improper_mixer.plant import BatchPlant, noise_stride
 from improper_mixer.rollout import rollout
 from improper_mixer.streams import PLANT, SELECTION, BlockStream
+from mdp_helpers import random_mdp
 from sim_nodes.finite_mdps import chain_controllers, chain_mdp
 
 
-def random_mdp(seed, S, A, M, gamma=0.8, terminal=()):
-    """A random finite MDP with rewards in [0, 1], full-support start and M random controllers."""
-    rng = np.random.default_rng(seed)
-    P = rng.dirichlet(np.ones(S), size=(S, A))
-    r = rng.random((S, A))
-    for s in terminal:
-        P[s] = 0.0
-        P[s, :, s] = 1.0
-        r[s] = 0.0
-    mu = rng.dirichlet(np.ones(S))
-    K = rng.dirichlet(np.ones(A), size=(M, S))
-    return FiniteMDP(P, r, mu, gamma, terminal=terminal), K
 
 
 def mc_returns(mdp, K, p, episodes, T, seed=0, dwell=1):

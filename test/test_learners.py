@@ -13,16 +13,10 @@ from improper_mixer.learners import (ProjectionFreePG, SoftmaxPG, make_learner,
                                      theorem_5_1_step_size)
 from improper_mixer.policy import softmax
 from improper_mixer.rollout import OfflineRunner
+from mdp_helpers import random_mdp
 from sim_nodes.finite_mdps import chain_controllers, chain_mdp
 
 
-def random_mdp(seed, S, A, M, gamma):
-    rng = np.random.default_rng(seed)
-    P = rng.dirichlet(np.ones(S), size=(S, A))
-    r = rng.random((S, A))
-    mu = rng.dirichlet(np.ones(S))
-    K = rng.dirichlet(np.ones(A), size=(M, S))
-    return FiniteMDP(P, r, mu, gamma), K
 
 
 def bandit(gamma=0.5):

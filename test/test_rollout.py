@@ -11,19 +11,14 @@ from improper_mixer.plant import noise_stride
 from improper_mixer.policy import cumulative, sample_index, softmax
 from improper_mixer.rollout import OfflineRunner, accumulate_return, rollout
 from improper_mixer.streams import PLANT, SELECTION, BlockStream, EpisodeStream
+from mdp_helpers import random_mdp as _random_mdp
 from sim_nodes.finite_mdps import chain_controllers, chain_mdp
 
 
+
 def random_mdp(seed, S, A, M, gamma=0.8, terminal=()):
-    rng = np.random.default_rng(seed)
-    P = rng.dirichlet(np.ones(S), size=(S, A))
-    r = rng.random((S, A))
-    for s in terminal:
-        P[s] = 0.0
-        P[s, :, s] = 1.0
-    mu = rng.dirichlet(np.ones(S))
-    K = rng.dirichlet(np.ones(A), size=(M, S))
-    return FiniteMDP(P, r, mu, gamma, terminal=terminal), K
+    """Terminal states keep their rewards here: the tests check they are never counted."""
+    return _random_mdp(seed, S, A, M, gamma, terminal, zero_terminal_reward=False)
 
 
 def controllers_of(K):
