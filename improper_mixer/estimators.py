@@ -4,8 +4,9 @@ Each estimator answers two questions for one iteration:
 
 ``plan(theta, rng) -> (thetas (n, M), keys (n,))``
     which parameters to roll out, and which episodes share random numbers (same key);
-``gradient(theta, plans, results, gamma) -> g (M,)``
-    the estimate of grad_theta V^{pi_theta}(mu) from the finished episodes.
+``gradient(theta, results, gamma) -> g (M,)``
+    the estimate of grad_theta V^{pi_theta}(mu) from the finished episodes, given as one
+    :class:`EpisodeResults` of stacked arrays (episodes in the order they were planned).
 
 * :class:`ExactGradient`: the oracle of Algorithm 1 (finite MDPs, :mod:`improper_mixer.exact`).
 * :class:`GradEst`: Algorithm 4 as written (u uniform on the unit sphere, #runs perturbations,
@@ -20,14 +21,78 @@ Each estimator answers two questions for one iteration:
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .policy import softmax
 
 __all__ = ['GradientEstimator', 'ExactGradient', 'GradEst', 'ScoreFunction', 'ESTIMATORS',
-           'unit_sphere']
+           'EpisodeResults', 'unit_sphere']
 
 ESTIMATORS = ('exact', 'paper', 'two-sided', 'score')
+
+
+@dataclass(frozen=True)
+class EpisodeResults:
+    """Finished episodes of one iteration as stacked arrays (what a learner tells its estimator).
+
+    Arrays, not a record per episode: the offline path tells thousands of episodes per
+    iteration, and stacking them once is what keeps the learner at numpy speed.
+
+    Attributes
+    ----------
+    returns : ndarray, shape (n,)
+        Discounted return of each episode.
+    selections : ndarray of int, shape (n, T), or None
+        Controller applied at each tick, -1 after the episode ended.
+    rewards : ndarray, shape (n, T), or None
+        Per-tick rewards (0 after the end); None if any episode was told without them.
+    sampled : ndarray of bool, shape (n, T), or None
+        Ticks where the controller was drawn afresh; None means every played tick
+        (``selections >= 0``).
+    available : ndarray of bool, shape (n, T, M), or None
+        Controllers that could be drawn at each tick; None means all of them.
+    """
+
+    returns: np.ndarray
+    selections: np.ndarray | None = None
+    rewards: np.ndarray | None = None
+    sampled: np.ndarray | None = None
+    available: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.returns)
+
+    @classmethod
+    def concatenate(cls, parts) -> 'EpisodeResults':
+        """One result set from parts told separately (e.g. one episode at a time by the mixer node).
+
+        A field missing from some parts is filled with what its absence means (``sampled``:
+        every played tick; ``available``: every controller) or, for ``selections`` and
+        ``rewards``, dropped for the whole set.
+        """
+        parts = list(parts)
+        if len(parts) == 1:
+            return parts[0]
+        if not parts:
+            return cls(np.zeros(0))
+
+        def joined(name, fill=None):
+            values = [getattr(p, name) for p in parts]
+            if all(v is None for v in values):
+                return None
+            if fill is None and any(v is None for v in values):
+                return None
+            return np.concatenate([fill(p) if v is None else v for p, v in zip(parts, values)])
+
+        selections = joined('selections')
+        sampled = available = None
+        if selections is not None:
+            sampled = joined('sampled', fill=lambda p: p.selections >= 0)
+            m = next((p.available.shape[-1] for p in parts if p.available is not None), 0)
+            available = joined('available', fill=lambda p: np.ones(p.selections.shape + (m,), dtype=bool))
+        return cls(np.concatenate([p.returns for p in parts]), selections, joined('rewards'), sampled, available)
 
 
 def unit_sphere(rng: np.random.Generator, n: int, dim: int) -> np.ndarray:
@@ -50,14 +115,14 @@ class GradientEstimator:
     def plan(self, theta, rng):  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def gradient(self, theta, plans, results, gamma):  # pragma: no cover - abstract
+    def gradient(self, theta, results: EpisodeResults, gamma):  # pragma: no cover - abstract
         raise NotImplementedError
 
 
 class ExactGradient(GradientEstimator):
     """Exact value gradient from an oracle ``gradient_fn(theta) -> (M,)`` (Algorithm 1).
 
-    It plans no rollouts: telling an empty result list performs the update.
+    It plans no rollouts: telling no episodes (``tell([])``) performs the update.
     """
 
     name = 'exact'
@@ -70,7 +135,7 @@ class ExactGradient(GradientEstimator):
     def plan(self, theta, rng):
         return np.zeros((0, len(theta))), np.zeros(0, dtype=np.int64)
 
-    def gradient(self, theta, plans, results, gamma):
+    def gradient(self, theta, results, gamma):
         return np.asarray(self.gradient_fn(theta), dtype=np.float64)
 
 
@@ -118,7 +183,8 @@ class GradEst(GradientEstimator):
         signs = (1.0, -1.0) if self.two_sided else (1.0,)
         ns, r = len(signs), self.rollouts
         # run i, sign s, rollout l plays theta + s*alpha*u_i (episode order: run, sign, rollout)
-        steps = np.stack([s * self.alpha * u for s in signs], axis=1)  # (runs, signs, M)
+        steps = (np.stack([s * self.alpha * u for s in signs], axis=1) if self.two_sided
+                 else (1.0 * self.alpha * u)[:, None, :])  # (runs, signs, M); the same floats either way
         thetas = (theta + steps)[:, :, None, :].repeat(r, axis=2).reshape(-1, m)
         if self.common_random_numbers:
             # rollout l of +u and -u share a key; keys differ across runs and rollouts
@@ -128,9 +194,9 @@ class GradEst(GradientEstimator):
             keys = np.arange(self.runs * ns * r, dtype=np.int64)
         return thetas, keys
 
-    def gradient(self, theta, plans, results, gamma):
+    def gradient(self, theta, results, gamma):
         m = len(theta)
-        returns = np.array([r['return'] for r in results])
+        returns = results.returns
         u = self._u  # the directions drawn by plan() for this iteration
         per_run = returns.reshape(self.runs, 2 if self.two_sided else 1, self.rollouts).mean(axis=2)
         mr = 0.5 * (per_run[:, 0] - per_run[:, 1]) if self.two_sided else per_run[:, 0]
@@ -171,20 +237,18 @@ class ScoreFunction(GradientEstimator):
     def plan(self, theta, rng):
         return np.repeat(np.asarray(theta)[None], self.episodes, axis=0), np.arange(self.episodes)
 
-    def gradient(self, theta, plans, results, gamma):
+    def gradient(self, theta, results, gamma):
         p = softmax(theta)
         m = len(theta)
-        if any('selections' not in r for r in results):
+        if results.selections is None:
             raise ValueError('the score estimator needs the selected controllers of every episode')
-        sel = np.stack([np.asarray(r['selections'], dtype=np.int64) for r in results])
+        sel = np.asarray(results.selections, dtype=np.int64)
         n, horizon = sel.shape
-        sampled = np.stack([np.asarray(r['sampled'], dtype=bool) if 'sampled' in r else sel[i] >= 0
-                            for i, r in enumerate(results)]) & (sel >= 0)
+        played = sel >= 0
+        sampled = played if results.sampled is None else np.asarray(results.sampled, dtype=bool) & played
         # score of each tick: e_m - pi (renormalised over the available controllers)
-        if any('available' in r for r in results):
-            # episodes told without a mask had every controller available
-            avail = np.stack([np.asarray(r['available'], dtype=bool) if 'available' in r
-                              else np.ones((horizon, m), dtype=bool) for r in results])
+        if results.available is not None:
+            avail = np.asarray(results.available, dtype=bool)
             q = np.where(avail, p, 0.0)
             tot = q.sum(axis=-1, keepdims=True)
             q = np.divide(q, tot, out=np.zeros_like(q), where=tot > 0)
@@ -195,14 +259,13 @@ class ScoreFunction(GradientEstimator):
         onehot = np.zeros((n, horizon, m))
         np.put_along_axis(onehot, np.clip(sel, 0, m - 1)[..., None], 1.0, axis=-1)
         scores = (onehot - q) * sampled[..., None]
-        if all('rewards' in r for r in results):
-            rew = np.stack([np.asarray(r['rewards'], dtype=np.float64) for r in results])
+        if results.rewards is not None:
+            rew = np.asarray(results.rewards, dtype=np.float64)
             disc = gamma ** np.arange(horizon)
             # reward-to-go G_t = sum_{t' >= t} gamma^t' r_t'
             togo = np.cumsum((rew * disc)[:, ::-1], axis=1)[:, ::-1]
         else:
-            ret = np.array([r['return'] for r in results])
-            togo = np.repeat(ret[:, None], horizon, axis=1)
+            togo = np.repeat(np.asarray(results.returns)[:, None], horizon, axis=1)
         if self.baseline:
             togo = togo - (togo.sum(axis=0, keepdims=True) - togo) / (n - 1)
         return (scores * togo[..., None]).sum(axis=1).mean(axis=0)

@@ -2,7 +2,10 @@
 
 ``ask()`` gives the parameters to roll out next (a :class:`RolloutPlan`), ``tell(...)`` takes each
 finished episode's return (and, for the score estimator, the controller indices sampled in it);
-the learner decides when it has enough episodes to update theta. The learner owns neither the
+the learner decides when it has enough episodes to update theta. ``ask_batch()`` gives the rest
+of the iteration as one :class:`PlanBatch` of stacked arrays and ``tell`` takes stacked arrays
+back, so the offline path handles thousands of episodes per iteration without a Python object per
+episode; the mixer node asks and tells one episode at a time through the same calls. The learner owns neither the
 plant nor the loop, so the offline batch runner and the ROS mixer node drive the *same* object.
 
 * :class:`SoftmaxPG`: softmax policy gradient ascent theta <- theta + eta * g (Algorithm 1 with
@@ -14,6 +17,7 @@ plant nor the loop, so the offline batch runner and the ROS mixer node drive the
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,7 +26,7 @@ from . import estimators as est
 from .policy import softmax, validate_probabilities, validate_theta
 from .streams import LEARNER, seed_sequence
 
-__all__ = ['RolloutPlan', 'SoftmaxPG', 'ProjectionFreePG', 'theorem_5_1_step_size', 'make_learner']
+__all__ = ['RolloutPlan', 'PlanBatch', 'SoftmaxPG', 'ProjectionFreePG', 'theorem_5_1_step_size', 'make_learner']
 
 
 def theorem_5_1_step_size(gamma: float) -> float:
@@ -50,6 +54,36 @@ class RolloutPlan:
     index: int  # position within the current iteration
 
 
+@dataclass(frozen=True, eq=False)
+class PlanBatch(Sequence):
+    """Episodes of one iteration as stacked arrays; a sequence of :class:`RolloutPlan` rows.
+
+    Attributes
+    ----------
+    thetas, probabilities : ndarray, shape (n, M)
+    noise_keys : ndarray of int64, shape (n,)
+    start : int
+        Position of the first row within the iteration.
+    """
+
+    thetas: np.ndarray
+    probabilities: np.ndarray
+    noise_keys: np.ndarray
+    start: int = 0
+
+    def __len__(self) -> int:
+        return len(self.noise_keys)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            lo, _, _ = i.indices(len(self))
+            if i.step not in (None, 1):
+                raise ValueError('PlanBatch slices must be contiguous')
+            return PlanBatch(self.thetas[i], self.probabilities[i], self.noise_keys[i], self.start + lo)
+        i = range(len(self))[i]  # negative indices and bounds, as for a list
+        return RolloutPlan(self.thetas[i], self.probabilities[i], int(self.noise_keys[i]), self.start + i)
+
+
 @dataclass
 class UpdateRecord:
     iteration: int
@@ -73,13 +107,14 @@ class _PlannedLearner:
         self.iteration = 0
         self.next_key = 0
         self.history: list[UpdateRecord] = []
-        self._plan: list[RolloutPlan] | None = None
+        self._plan: PlanBatch | None = None
         self._plan_start = None  # (rng state, next_key) before the current plan was drawn
         self._asked = 0
-        self._results: list[dict] = []
+        self._told = 0
+        self._results: list[est.EpisodeResults] = []  # the parts told so far, in order
 
     # -- planning -------------------------------------------------------------------------------
-    def _make_plan(self) -> list[RolloutPlan]:  # pragma: no cover - abstract
+    def _make_plan(self) -> PlanBatch:  # pragma: no cover - abstract
         raise NotImplementedError
 
     def _ensure_plan(self):
@@ -89,6 +124,7 @@ class _PlannedLearner:
             self._plan_start = (self.rng.bit_generator.state, self.next_key)  # a fresh dict
             self._plan = self._make_plan()
             self._asked = 0
+            self._told = 0
             self._results = []
 
     @property
@@ -105,7 +141,7 @@ class _PlannedLearner:
         self._asked += 1
         return plan
 
-    def ask_batch(self) -> list[RolloutPlan]:
+    def ask_batch(self) -> PlanBatch:
         """Every episode of the current iteration not yet asked for (the offline batch path)."""
         self._ensure_plan()
         plans = self._plan[self._asked:]
@@ -138,10 +174,9 @@ class _PlannedLearner:
         n = returns.shape[0]
         if not np.all(np.isfinite(returns)):
             raise ValueError(f'returns must be finite, got {returns}')
-        if len(self._results) + n > self._asked:
-            raise ValueError(f'told {len(self._results) + n} episodes but only {self._asked} were asked for')
+        if self._told + n > self._asked:
+            raise ValueError(f'told {self._told + n} episodes but only {self._asked} were asked for')
         extras = {'selections': selections, 'rewards': rewards, 'sampled': sampled, 'available': available}
-        arrays = {}
         for key, value in extras.items():
             if value is not None:
                 value = np.asarray(value)
@@ -149,27 +184,34 @@ class _PlannedLearner:
                     value = value[None]
                 if value.shape[0] != n:
                     raise ValueError(f'{key} has {value.shape[0]} episodes but returns has {n}')
-                arrays[key] = value
-        told_before = len(self._results)
-        for i in range(n):
-            self._results.append({'return': returns[i], **{k: v[i] for k, v in arrays.items()}})
-        if len(self._results) == len(self._plan):
+                extras[key] = value
+        if n:
+            self._results.append(est.EpisodeResults(returns, **extras))
+            self._told += n
+        if self._told == len(self._plan):
             try:
                 return self._update()
             except Exception:
                 # A refused update leaves the learner as it was, so the episodes can be told again.
-                del self._results[told_before:]
+                if n:
+                    self._results.pop()
+                    self._told -= n
                 raise
         return None
 
-    def _finish_iteration(self, gradient, new_theta_probs, theta):
-        mean_return = float(np.mean([r['return'] for r in self._results])) if self._results else float('nan')
+    def _told_results(self) -> est.EpisodeResults:
+        """Every episode told in this iteration, stacked (one part is used as it is: no copy)."""
+        return est.EpisodeResults.concatenate(self._results)
+
+    def _finish_iteration(self, gradient, new_theta_probs, theta, results):
+        mean_return = float(np.mean(results.returns)) if len(results) else float('nan')
         record = UpdateRecord(self.iteration + 1, np.array(theta), np.array(new_theta_probs),
-                              np.asarray(gradient, dtype=np.float64), mean_return, len(self._results))
+                              np.asarray(gradient, dtype=np.float64), mean_return, len(results))
         self.history.append(record)
         self.iteration += 1
         self._plan = None
         self._asked = 0
+        self._told = 0
         self._results = []
         return record
 
@@ -197,6 +239,7 @@ class _PlannedLearner:
         self._load_params(state['params'])
         self._plan = None
         self._asked = 0
+        self._told = 0
         self._results = []
 
 
@@ -247,15 +290,16 @@ class SoftmaxPG(_PlannedLearner):
         base = self.next_key
         self.next_key += int(keys.max()) + 1 if keys.size else 0
         probs = softmax(thetas)  # one call for every episode of the iteration (same floats per row)
-        return [RolloutPlan(thetas[i], probs[i], base + int(keys[i]), i) for i in range(len(thetas))]
+        return PlanBatch(thetas, probs, base + np.asarray(keys, dtype=np.int64))
 
     def _update(self):
-        g = self.estimator.gradient(self.theta, self._plan, self._results, self.gamma)
+        results = self._told_results()
+        g = self.estimator.gradient(self.theta, results, self.gamma)
         g = np.asarray(g, dtype=np.float64)
         if not np.all(np.isfinite(g)):
             raise FloatingPointError(f'gradient estimate is not finite: {g}')
         self.theta = self.theta + self.learning_rate * g
-        return self._finish_iteration(g, softmax(self.theta), self.theta)
+        return self._finish_iteration(g, softmax(self.theta), self.theta, results)
 
     def _params_state(self):
         return {'theta': self.theta.tolist()}
@@ -299,14 +343,14 @@ class ProjectionFreePG(_PlannedLearner):
     def _make_plan(self):
         key = self.next_key
         self.next_key += 1
-        return [RolloutPlan(self.pi.copy(), self.pi.copy(), key, 0)]
+        return PlanBatch(self.pi[None].copy(), self.pi[None].copy(), np.array([key], dtype=np.int64))
 
     def _update(self):
-        (result,) = self._results
-        if 'selections' not in result:
+        results = self._told_results()
+        if results.selections is None:
             raise ValueError('ProjectionFreePG.tell needs the selected controller (selections)')
-        m_t = int(np.asarray(result['selections']).ravel()[0])
-        reward = float(result['return'])
+        m_t = int(np.asarray(results.selections[0]).ravel()[0])
+        reward = float(results.returns[0])
         if not (0.0 <= reward <= 1.0):
             raise ValueError(f'Algorithm 2 needs rewards in [0, 1], got {reward}')
         pi = self.pi
@@ -319,7 +363,7 @@ class ProjectionFreePG(_PlannedLearner):
         new[leader] = 0.0
         new[leader] = 1.0 - new.sum()
         self.pi = validate_probabilities(np.clip(new, 0.0, 1.0) / np.clip(new, 0.0, 1.0).sum(), 'pi')
-        return self._finish_iteration(step, self.pi, self.pi)
+        return self._finish_iteration(step, self.pi, self.pi, results)
 
     def _params_state(self):
         return {'pi': self.pi.tolist()}

@@ -65,7 +65,10 @@ def sample_index(cdf, u) -> np.ndarray:
     """
     cdf = np.asarray(cdf, dtype=np.float64)
     u = np.asarray(u, dtype=np.float64)
-    idx = np.sum(u[..., None] >= cdf[..., :-1], axis=-1).astype(np.int64)
+    # counted one table column at a time: a sum over a short last axis is numpy's slow path
+    idx = (u >= cdf[..., 0]).astype(np.int64) if cdf.shape[-1] > 1 else np.zeros(u.shape, dtype=np.int64)
+    for k in range(1, cdf.shape[-1] - 1):
+        idx += u >= cdf[..., k]
     # Only a u >= cdf[-1] (< 1 by rounding) can land on a trailing zero-probability entry: send it
     # to the last index whose cdf step is positive (M-1 if the table has no step at all).
     over = u >= cdf[..., -1]

@@ -9,6 +9,7 @@ graph, which replays the same blocks one tick at a time, reproduces these runs e
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,14 +18,15 @@ from .plant import BatchPlant, check_controllers, noise_stride
 from .policy import cumulative, sample_index
 from .streams import PLANT, SELECTION, BlockStream
 
-__all__ = ['EpisodeBatch', 'rollout', 'OfflineRunner', 'accumulate_return']
+__all__ = ['EpisodeBatch', 'rollout', 'OfflineRunner', 'accumulate_return', 'discounted_returns']
 
 
 def accumulate_return(ret, discount, reward, gamma):
     """One tick of the discounted return: ret + discount * reward, and the next discount.
 
-    The mixer node calls this per tick with scalars; :func:`rollout` with arrays. Same operations
-    in the same order, so both produce the same floating-point return.
+    The mixer node calls this per tick with scalars; :func:`rollout` computes the same sums for a
+    whole batch at once with :func:`discounted_returns`, which performs the same operations in the
+    same order, so both produce the same floating-point return.
     """
     return ret + discount * reward, discount * gamma
 
@@ -87,64 +89,94 @@ def rollout(plant: BatchPlant, controllers, probabilities, episode_length: int, 
     # Every controller draw of the episode at once: sample_index compares each uniform with its
     # own episode's table, so drawing all ticks in one call gives the same indices as one call
     # per tick (the mixer node draws them one tick at a time from the same uniforms).
-    draw_ticks = np.arange(0, episode_length, dwell_ticks)
-    drawn = sample_index(np.broadcast_to(cdf[:, None, :], (b, draw_ticks.size, m)),
-                         selection_uniforms[:, draw_ticks])  # (B, draws)
-    ret = np.zeros(b)
-    discount = 1.0
+    draw_uniforms = selection_uniforms[:, ::dwell_ticks]  # a view: the uniforms of the draw ticks
+    drawn = sample_index(np.broadcast_to(cdf[:, None, :], draw_uniforms.shape + (m,)), draw_uniforms)  # (B, draws)
+    # The loop does only what needs the previous tick: act, select, step. Everything that can be
+    # derived afterwards (who was still playing, masked rewards, the discounted return,
+    # selections) is computed once from the records and the tick each episode ended at.
+    rewards = np.zeros((episode_length, b))          # tick-major: contiguous row writes
     alive = np.ones(b, dtype=bool)
-    # per-tick records are filled row by row (tick-major, contiguous writes) and transposed at the end
-    rewards = np.zeros((episode_length, b))
-    selections = np.full((episode_length, b), -1, dtype=np.int64)
-    sampled = np.zeros((episode_length, b), dtype=bool)
-    lengths = np.zeros(b, dtype=np.int64)
+    ended_at = np.full(b, episode_length - 1)        # last tick played, for those that ended early
+    any_ended = False
     chosen = np.zeros(b, dtype=np.int64)
-    groups = mask = None
+    groups = None
+    first_mask = None  # m == 2: where the first controller applies (this draw)
     for t in range(episode_length):
         if t % dwell_ticks == 0:
             chosen = drawn[:, t // dwell_ticks]
-            sampled[t] = alive
-            groups = mask = None
+            groups = first_mask = None
         if m == 1:
             action = controllers[0].act(states)
         elif m == 2:
             # Both controllers on the whole batch, then each row takes its chosen one's action
             # (a selection: the values are copied unchanged, as stacking and indexing did).
-            if mask is None:
-                mask = chosen == 0
             a0, a1 = controllers[0].act(states), controllers[1].act(states)
             if np.shape(a0) != np.shape(a1):
                 raise ValueError(f'controllers returned actions of shapes {np.shape(a0)} and {np.shape(a1)}')
-            action = np.where(mask.reshape((b,) + (1,) * (np.ndim(a0) - 1)), a0, a1)
+            if first_mask is None or first_mask.shape != np.shape(a0):
+                # in the action's shape: np.where with a broadcast (B, 1) mask costs several
+                # times one with a full mask
+                first_mask = np.repeat(chosen == 0, math.prod(np.shape(a0)[1:])).reshape(np.shape(a0))
+            action = np.where(first_mask, a0, a1)
         else:
             # Three or more: each controller acts only on the rows that apply it. A controller's
             # row does not depend on the batch it is computed in (the Controller protocol of
             # plant.py), so these are the same actions as computing every controller on the whole
             # batch and picking, at a fraction of the cost of the expensive ones.
             if groups is None:
-                groups = [(k, np.flatnonzero(chosen == k)) for k in range(m)]
-                groups = [(k, rows) for k, rows in groups if rows.size]
+                # rows grouped by controller: one stable (radix, for small integers) sort, cheaper
+                # than M flatnonzero calls; inverse maps the concatenated outputs back to rows
+                order = np.argsort(chosen.astype(np.uint8) if m <= 255 else chosen, kind='stable')
+                bounds = [0] + np.cumsum(np.bincount(chosen, minlength=m)).tolist()
+                groups = [(k, order[bounds[k]:bounds[k + 1]]) for k in range(m) if bounds[k + 1] > bounds[k]]
+                inverse = np.empty(b, dtype=np.intp)
+                inverse[order] = np.arange(b)
             if len(groups) <= 1:
                 action = controllers[groups[0][0] if groups else 0].act(states)
             else:
-                parts = [(rows, controllers[k].act(states[rows])) for k, rows in groups]
-                shapes = {np.shape(a)[1:] for _, a in parts}
+                # ndarray.take: the same gathers as fancy indexing at a fraction of the call cost
+                states = np.asarray(states)
+                parts = [controllers[k].act(states.take(rows, axis=0)) for k, rows in groups]
+                shapes = {np.shape(a)[1:] for a in parts}
                 if len(shapes) != 1:
                     raise ValueError(f'controllers returned actions of different shapes {sorted(shapes)}')
-                action = np.empty((b,) + shapes.pop(), dtype=np.result_type(*[a for _, a in parts]))
-                for rows, a in parts:
-                    action[rows] = a
+                action = np.concatenate(parts).take(inverse, axis=0)
         states, r, term = plant.step(action, plant_noise[:, d0 + t * d:d0 + (t + 1) * d])
-        r = np.where(alive, r, 0.0)
-        ret, discount = accumulate_return(ret, discount, r, gamma)
         rewards[t] = r
-        selections[t] = np.where(alive, chosen, -1)
-        lengths += alive
-        alive &= ~np.asarray(term, dtype=bool)
-        if not alive.any():
-            break
-    # (B, T) views of the tick-major records (Fortran-ordered; indexing them copies as usual)
-    return EpisodeBatch(ret, rewards.T, selections.T, sampled.T, lengths, lengths < episode_length)
+        term = np.asarray(term, dtype=bool)
+        if term.any():
+            ended_now = term & alive
+            ended_at[ended_now] = t
+            any_ended = True
+            alive &= ~term
+            if not alive.any():
+                break
+    lengths = ended_at + 1
+    draw_tick = np.arange(episode_length) % dwell_ticks == 0
+    selections = drawn if dwell_ticks == 1 else np.repeat(drawn, dwell_ticks, axis=1)[:, :episode_length]
+    if any_ended:
+        # playing[t, i]: episode i had not ended before tick t (its tick-t reward and draw count)
+        playing = np.arange(episode_length)[:, None] < lengths
+        np.copyto(rewards, 0.0, where=~playing)          # whatever the plant returned after the end
+        selections = np.where(playing.T, selections, -1)
+        sampled = playing.T & draw_tick
+    else:
+        sampled = np.broadcast_to(draw_tick, (b, episode_length)).copy()
+    ret = discounted_returns(rewards, gamma)
+    # rewards as a (B, T) view of the tick-major record (Fortran-ordered; indexing copies as usual)
+    return EpisodeBatch(ret, rewards.T, selections, sampled, lengths, lengths < episode_length)
+
+
+def discounted_returns(rewards, gamma: float) -> np.ndarray:
+    """sum_t gamma^t r_t of tick-major rewards (T, B), tick by tick with :func:`accumulate_return`.
+
+    The same calls, in the same order, as the mixer node's per-tick loop: the same floats.
+    """
+    ret = np.zeros(rewards.shape[1:])
+    discount = 1.0
+    for row in rewards:
+        ret, discount = accumulate_return(ret, discount, row, gamma)
+    return ret
 
 
 class OfflineRunner:
@@ -184,33 +216,36 @@ class OfflineRunner:
         if len(learners) != len(self.plant_streams):
             raise ValueError(f'{len(learners)} learners for {len(self.plant_streams)} trials')
         plans = [lr.ask_batch() for lr in learners]
-        probs, pnoise, unif, eps, owner = [], [], [], [], []
+        probs, pnoise, unif, eps = [], [], [], []
+        bounds = np.zeros(len(learners) + 1, dtype=np.int64)  # trial t owns rows bounds[t]:bounds[t+1]
         for t, trial_plans in enumerate(plans):
-            if not trial_plans:
+            n = len(trial_plans)
+            bounds[t + 1] = bounds[t] + n
+            if not n:
                 continue
-            keys = np.array([p.noise_key for p in trial_plans])
-            ids = self.episodes_done[t] + np.arange(len(trial_plans))
-            self.episodes_done[t] += len(trial_plans)
+            keys = trial_plans.noise_keys
+            ids = self.episodes_done[t] + np.arange(n)
+            self.episodes_done[t] += n
             pnoise.append(self.plant_streams[t].blocks(keys if self.common_random_numbers else ids))
             unif.append(self.selection_streams[t].blocks(keys))
-            probs.append(np.array([p.probabilities for p in trial_plans]))
+            probs.append(trial_plans.probabilities)
             eps.append(ids)
-            owner.append(np.full(len(trial_plans), t))
         batch = None
         if probs:
             batch = rollout(self.plant, self.controllers, np.concatenate(probs), self.episode_length,
                             self.gamma, np.concatenate(pnoise), np.concatenate(unif),
                             self.dwell_ticks, np.concatenate(eps))
             self.env_steps += batch.steps
-            owner = np.concatenate(owner)
+            owner = np.repeat(np.arange(len(learners)), np.diff(bounds))
             self.env_steps_per_trial += np.bincount(owner, weights=batch.lengths,
-                                                    minlength=len(self.plant_streams)).astype(np.int64)
+                                                    minlength=len(learners)).astype(np.int64)
         records = []
         for t, lr in enumerate(learners):
-            if not plans[t]:
+            # each trial's episodes are one contiguous block of rows: slices, no copies
+            rows = slice(bounds[t], bounds[t + 1])
+            if rows.start == rows.stop:
                 records.append(lr.tell([]))
                 continue
-            idx = owner == t
-            records.append(lr.tell(batch.returns[idx], selections=batch.selections[idx],
-                                   rewards=batch.rewards[idx], sampled=batch.sampled[idx]))
+            records.append(lr.tell(batch.returns[rows], selections=batch.selections[rows],
+                                   rewards=batch.rewards[rows], sampled=batch.sampled[rows]))
         return records

@@ -147,16 +147,30 @@ class _SetController:
         self.name = _check_name(name)
         self.sets = independent_sets(self.n_links)
         self._m = set_matrix(self.n_links)
-        # members[k] = 0-based links of set k (for explicit sums, no BLAS)
-        self._members = [[j - 1 for j in s] for s in self.sets]
+        # member_index[i, k] = the i-th (0-based) link of set k, or n_links (a row of zeros) for
+        # sets with fewer members: the sums are explicit, fixed-order additions, no BLAS
+        width = max(len(s) for s in self.sets)
+        self._member_index = np.full((width, len(self.sets)), self.n_links, dtype=np.intp)
+        for k, members in enumerate(self.sets):
+            self._member_index[:len(members), k] = [j - 1 for j in members]
 
     def _weights(self, x):
-        """W[b, k] = sum_{j in set k} x[b, j], summed explicitly."""
-        w = np.zeros((len(x), len(self.sets)))
-        for k, mem in enumerate(self._members):
-            for j in mem:
-                w[:, k] += x[:, j]
+        """W[k, b] = sum_{j in set k} x[b, j] (sets-major), added member by member in set order.
+
+        The same additions for every row whatever the batch, so a controller node acting on one
+        state computes the same sums as a batched rollout. Sets-major, because gathering whole
+        rows (``take`` along axis 0) is far cheaper in numpy than gathering columns.
+        """
+        padded = np.zeros((self.n_links + 1, len(x)))
+        padded[:self.n_links] = x.T
+        w = padded.take(self._member_index[0], axis=0)
+        for index in self._member_index[1:]:
+            w = w + padded.take(index, axis=0)
         return w
+
+    def _serve(self, best_set):
+        """Service vectors (B, N) of the chosen set indices (ties already went to the first set)."""
+        return self._m.take(best_set, axis=0)
 
 
 class MaxWeight(_SetController):
@@ -167,7 +181,8 @@ class MaxWeight(_SetController):
 
     def act(self, states) -> np.ndarray:
         s = _states(states, self.n_links)
-        return self._m[np.argmax(self._weights(s), axis=1)]
+        # argmax along the last axis of a contiguous array: numpy's fast case
+        return self._serve(np.argmax(self._weights(s).T.copy(), axis=1))
 
 
 class MaxEgressRate(_SetController):
@@ -180,8 +195,8 @@ class MaxEgressRate(_SetController):
         s = _states(states, self.n_links)
         egress = self._weights((s > 0).astype(np.float64))
         weight = self._weights(s)
-        best = egress == egress.max(axis=1, keepdims=True)
-        return self._m[np.argmax(np.where(best, weight, -np.inf), axis=1)]
+        best = egress == egress.max(axis=0)
+        return self._serve(np.argmax(np.where(best, weight, -np.inf).T.copy(), axis=1))
 
 
 class FixedSet:
@@ -201,7 +216,7 @@ class FixedSet:
 
     def act(self, states) -> np.ndarray:
         s = _states(states, self.n_links)
-        return np.broadcast_to(self._d, s.shape).copy()
+        return np.repeat(self._d[None], len(s), axis=0)
 
 
 def path_graph_controllers(n_links: int = 4):

@@ -81,11 +81,11 @@ def _service(actions, b, n, sets_ok):
     if a.shape != (b, n):
         raise ValueError(f'actions must be service vectors of shape ({b}, {n}), got {a.shape}')
     d = a > 0.5
-    if not np.all((a == 0.0) | (a == 1.0)):
+    if not (a == d).all():  # each entry 0 or 1 equals its own d (a NaN equals nothing): one pass, not three
         raise ValueError('service vectors must hold only 0 and 1')
-    bad = ~sets_ok(d)
-    if bad.any():
-        raise ValueError(f'infeasible service vector {a[np.argmax(bad)].tolist()}')
+    feasible = sets_ok(d)
+    if not feasible.all():
+        raise ValueError(f'infeasible service vector {a[np.argmin(feasible)].tolist()}')
     return d
 
 
@@ -196,7 +196,7 @@ class AlwaysServe:
 
     def act(self, states) -> np.ndarray:
         s = _states(states, self.n_queues)
-        out = np.zeros_like(s)
+        out = np.zeros(s.shape)
         out[:, self.queue - 1] = 1.0
         return out
 
@@ -210,7 +210,7 @@ class LongestQueueFirst:
     def act(self, states) -> np.ndarray:
         s = _states(states, 2)
         q1, q2 = s[:, 0], s[:, 1]
-        out = np.zeros_like(s)
+        out = np.zeros(s.shape)
         first = (q1 >= q2) & (q1 > 0)
         out[:, 0] = first
         out[:, 1] = ~first & (q2 > 0)

@@ -20,6 +20,8 @@ episodes (the variance of a one-episode budget if it scaled as 1/n); per env ste
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -95,8 +97,8 @@ def run_gradest(name, n_estimates, crn_plant, seed, **kwargs):
     thetas = np.concatenate([t for t, _ in plans])
     keys = np.concatenate([k + i * span for i, (_, k) in enumerate(plans)])
     batch = play(mdp, controllers, thetas, keys, T, seed, crn_plant)
-    grads = np.array([e.gradient(theta, None, [{'return': r} for r in batch.returns[i * per:(i + 1) * per]],
-                                 mdp.gamma) for i, e in enumerate(estimators)])
+    grads = np.array([e.gradient(theta, est.EpisodeResults(batch.returns[i * per:(i + 1) * per]), mdp.gamma)
+                      for i, e in enumerate(estimators)])
     return grads, per, batch.steps / n_estimates
 
 
@@ -111,12 +113,9 @@ def run_score(name, n_estimates, episodes, seed):
     with_rewards, whole_return = [], []
     for i in range(n_estimates):
         sl = slice(i * episodes, (i + 1) * episodes)
-        res = [{'return': batch.returns[j], 'selections': batch.selections[j], 'sampled': batch.sampled[j],
-                'rewards': batch.rewards[j]} for j in range(sl.start, sl.stop)]
-        with_rewards.append(e.gradient(theta, None, res, mdp.gamma))
-        for r in res:
-            del r['rewards']
-        whole_return.append(e.gradient(theta, None, res, mdp.gamma))
+        res = est.EpisodeResults(batch.returns[sl], batch.selections[sl], batch.rewards[sl], batch.sampled[sl])
+        with_rewards.append(e.gradient(theta, res, mdp.gamma))
+        whole_return.append(e.gradient(theta, dataclasses.replace(res, rewards=None), mdp.gamma))
     return np.array(with_rewards), np.array(whole_return), episodes, batch.steps / n_estimates
 
 
@@ -231,28 +230,31 @@ def test_gradest_formula_and_rescale():
     e_plain = est.GradEst(runs=2, rollouts=2, alpha=0.1)
     e_plain.plan(theta, np.random.default_rng(0))  # same rng seed: the same directions
     np.testing.assert_array_equal(e_plain._u, u)
-    g = e_plain.gradient(theta, None, [{'return': r} for r in returns], 0.9)
+    g = e_plain.gradient(theta, est.EpisodeResults(np.array(returns)), 0.9)
     expected = (2.0 * u[0] + (-0.5) * u[1]) / 2 * 2 / 0.1  # mean_i mr(i) u_i * M / alpha
     np.testing.assert_allclose(g, expected, rtol=1e-12)
-    g_scaled = e.gradient(theta, None, [{'return': r} for r in returns], 0.9)
+    g_scaled = e.gradient(theta, est.EpisodeResults(np.array(returns)), 0.9)
     np.testing.assert_allclose(g_scaled, 10 * expected / np.linalg.norm(expected), rtol=1e-12)
 
 
 def test_score_function_masking_and_dwell():
     theta = np.array([0.0, np.log(3.0)])  # pi = (0.25, 0.75)
     e = est.ScoreFunction(episodes=2, baseline=False)
-    res = [{'return': 1.0, 'selections': np.array([1, 1, -1]), 'sampled': np.array([True, False, False])},
-           {'return': 2.0, 'selections': np.array([0, 1, 1]), 'sampled': np.array([True, True, True])}]
-    g = e.gradient(theta, None, res, 0.9)
+    first = est.EpisodeResults(np.array([1.0]), selections=np.array([[1, 1, -1]]),
+                               sampled=np.array([[True, False, False]]))
+    second = est.EpisodeResults(np.array([2.0]), selections=np.array([[0, 1, 1]]),
+                                sampled=np.array([[True, True, True]]))
+    g = e.gradient(theta, est.EpisodeResults.concatenate([first, second]), 0.9)
     s0, s1 = np.array([1 - 0.25, -0.75]), np.array([-0.25, 1 - 0.75])
     expected = (1.0 * s1 + 2.0 * (s0 + 2 * s1)) / 2  # held ticks carry no score
     np.testing.assert_allclose(g, expected, rtol=1e-12)
     # a controller unavailable at a tick is removed from the softmax at that tick
-    avail = np.ones((3, 2), dtype=bool)
-    avail[1, 0] = False
-    res[1]['available'] = avail
-    res[0]['available'] = np.ones((3, 2), dtype=bool)
-    g_mask = e.gradient(theta, None, res, 0.9)
+    avail = np.ones((1, 3, 2), dtype=bool)
+    avail[0, 1, 0] = False
+    # the first episode is told without a mask: every controller was available to it
+    masked = est.EpisodeResults.concatenate([first, dataclasses.replace(second, available=avail)])
+    assert masked.available.shape == (2, 3, 2) and masked.available[0].all()
+    g_mask = e.gradient(theta, masked, 0.9)
     expected_mask = (1.0 * s1 + 2.0 * (s0 + 0 * s1 + s1)) / 2  # pi restricted to {1}: score 0
     np.testing.assert_allclose(g_mask, expected_mask, rtol=1e-12)
 
@@ -271,4 +273,19 @@ def test_estimator_validation():
     with pytest.raises(ValueError, match='gradient_fn'):
         est.ExactGradient(None)
     with pytest.raises(ValueError, match='selected controllers'):
-        est.ScoreFunction(2).gradient(np.zeros(2), None, [{'return': 1.0}, {'return': 0.0}], 0.9)
+        est.ScoreFunction(2).gradient(np.zeros(2), est.EpisodeResults(np.array([1.0, 0.0])), 0.9)
+
+
+def test_episode_results_concatenate_fills_what_absence_means():
+    """Parts told separately (the mixer tells one episode at a time) stack into one result set."""
+    a = est.EpisodeResults(np.array([1.0]), selections=np.array([[0, 1, -1]]), rewards=np.array([[1.0, 2.0, 0.0]]))
+    b = est.EpisodeResults(np.array([2.0, 3.0]), selections=np.array([[1, 1, 0], [0, 0, 0]]),
+                           sampled=np.array([[True, False, True], [True, True, True]]),
+                           available=np.ones((2, 3, 2), dtype=bool))
+    both = est.EpisodeResults.concatenate([a, b])
+    assert len(both) == 3 and both.returns.tolist() == [1.0, 2.0, 3.0]
+    assert both.rewards is None                                  # b was told without rewards
+    assert both.sampled.tolist()[0] == [True, True, False]       # a: every played tick was a draw
+    assert both.available.shape == (3, 3, 2) and both.available.all()
+    assert est.EpisodeResults.concatenate([a]) is a              # one part is used as it is
+    assert est.EpisodeResults.concatenate([a, est.EpisodeResults(np.array([0.0]))]).selections is None

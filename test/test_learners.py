@@ -42,7 +42,7 @@ def run_exact_pg(mdp, K, eta, iterations, theta0):
     lr = SoftmaxPG(len(K), est.ExactGradient(oracle), learning_rate=eta, gamma=mdp.gamma, theta0=theta0)
     probs = [lr.probabilities]
     for _ in range(iterations):
-        assert lr.ask_batch() == []
+        assert len(lr.ask_batch()) == 0
         rec = lr.tell([])
         assert rec is not None
         probs.append(rec.probabilities)
@@ -182,7 +182,7 @@ def test_ask_tell_bookkeeping():
     assert (first.index, second.index) == (0, 1)
     rest = lr.ask_batch()
     assert [p.index for p in rest] == [2, 3, 4, 5]
-    assert lr.ask_batch() == []
+    assert len(lr.ask_batch()) == 0
     with pytest.raises(RuntimeError, match='tell'):
         lr.ask()
     theta0 = lr.theta.copy()
@@ -199,7 +199,7 @@ def test_ask_tell_bookkeeping():
     assert lr.history == [rec]
     # the next iteration has fresh keys and an empty result list
     plans = lr.ask_batch()
-    assert min(p.noise_key for p in plans) > max(p.noise_key for p in [first, second] + rest)
+    assert min(p.noise_key for p in plans) > max(p.noise_key for p in [first, second, *rest])
     with pytest.raises(ValueError, match='finite'):
         lr.tell([np.nan])
     with pytest.raises(ValueError, match='episodes'):
@@ -283,7 +283,7 @@ def test_checkpoint_taken_mid_iteration_replays_the_same_plan():
     state = json.loads(json.dumps(lr.state_dict()))
     resumed = make_learner(3, 'two-sided', gamma=0.9, runs=2, rollouts=2, seed=3, learning_rate=0.1)
     resumed.load_state_dict(state)
-    original = [lr.ask()] + lr.ask_batch()
+    original = [lr.ask(), *lr.ask_batch()]
     replayed = resumed.ask_batch()
     assert len(replayed) == 8 and replayed[0].index == 0
     for p, q in zip(original, replayed[1:]):
