@@ -61,6 +61,15 @@ class EpisodeResults:
     sampled: np.ndarray | None = None
     available: np.ndarray | None = None
 
+    def __post_init__(self):
+        # Stored C-contiguous: numpy's reductions add in an order that depends on the memory
+        # layout (pairwise along a contiguous axis), and the mixer node (which stacks episodes)
+        # and the offline runner (views of its tick-major records) must get the same floats.
+        for name in ('returns', 'selections', 'rewards', 'sampled', 'available'):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, np.ascontiguousarray(value))
+
     def __len__(self) -> int:
         return len(self.returns)
 

@@ -289,3 +289,18 @@ def test_episode_results_concatenate_fills_what_absence_means():
     assert both.available.shape == (3, 3, 2) and both.available.all()
     assert est.EpisodeResults.concatenate([a]) is a              # one part is used as it is
     assert est.EpisodeResults.concatenate([a, est.EpisodeResults(np.array([0.0]))]).selections is None
+
+
+def test_score_gradient_does_not_depend_on_memory_layout():
+    """The offline runner tells views of its tick-major records (Fortran-ordered), the mixer node
+    stacked rows (C-ordered): with >= 8 episodes numpy's pairwise sums would differ by layout."""
+    rng = np.random.default_rng(0)
+    n, horizon, m = 10, 30, 3
+    e = est.ScoreFunction(episodes=n)
+    for _ in range(20):
+        rewards_tick_major = rng.standard_normal((horizon, 40))
+        as_views = rewards_tick_major.T[5:5 + n]
+        sel, ret, theta = rng.integers(0, m, (n, horizon)), rng.standard_normal(n), rng.standard_normal(m)
+        g_views = e.gradient(theta, est.EpisodeResults(ret, sel, as_views), 0.9)
+        g_rows = e.gradient(theta, est.EpisodeResults(ret, sel, np.ascontiguousarray(as_views)), 0.9)
+        assert g_views.tobytes() == g_rows.tobytes()
