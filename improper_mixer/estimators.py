@@ -1,12 +1,19 @@
 """Gradient estimators for :class:`improper_mixer.learners.SoftmaxPG`.
 
-Each estimator answers two questions for one iteration:
+Each estimator answers two questions for one iteration, for K learners at once (independent
+trials with the same settings; the mixer node's single learner is K = 1):
 
-``plan(theta, rng) -> (thetas (n, M), keys (n,))``
-    which parameters to roll out, and which episodes share random numbers (same key);
-``gradient(theta, results, gamma) -> g (M,)``
+``plan_many(thetas (K, M), rngs) -> (thetas (K, n, M), keys (n,), state)``
+    which parameters to roll out, which episodes share random numbers (same key), and what the
+    gradient will need of the draws (``state``, leading axis K, or None);
+``gradient_many(thetas (K, M), results, gamma, state) -> g (K, M)``
     the estimate of grad_theta V^{pi_theta}(mu) from the finished episodes, given as one
-    :class:`EpisodeResults` of stacked arrays (episodes in the order they were planned).
+    :class:`EpisodeResults` of stacked arrays with a leading learner axis (K, n, ...).
+
+One implementation serves both: the K axis only broadcasts, and every reduction runs along the
+same axis whatever K is, so a learner planned and updated alone gets the same floats as in a
+batch of trials. ``plan(theta, rng)`` and ``gradient(theta, results, gamma)`` are the K = 1 forms
+(``plan`` keeps its state for the following ``gradient``).
 
 * :class:`ExactGradient`: the oracle of Algorithm 1 (finite MDPs, :mod:`improper_mixer.exact`).
 * :class:`GradEst`: Algorithm 4 as written (u uniform on the unit sphere, #runs perturbations,
@@ -73,6 +80,17 @@ class EpisodeResults:
     def __len__(self) -> int:
         return len(self.returns)
 
+    def stacked(self, learners: int = 1) -> 'EpisodeResults':
+        """The same episodes with a leading learner axis: (learners, n / learners, ...) views.
+
+        Consecutive blocks of episodes belong to consecutive learners (how the offline runner
+        lays out the trials of a batch).
+        """
+        def split(value):
+            return None if value is None else value.reshape((learners, -1) + value.shape[1:])
+        return EpisodeResults(split(self.returns), split(self.selections), split(self.rewards),
+                              split(self.sampled), split(self.available))
+
     @classmethod
     def concatenate(cls, parts) -> 'EpisodeResults':
         """One result set from parts told separately (e.g. one episode at a time by the mixer node).
@@ -117,15 +135,30 @@ def _positive_int(value, name):
 
 
 class GradientEstimator:
-    """Base class; see the module docstring for the two methods."""
+    """Base class; see the module docstring for the methods."""
 
     name = 'base'
 
-    def plan(self, theta, rng):  # pragma: no cover - abstract
+    def plan_many(self, thetas, rngs):  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def gradient(self, theta, results: EpisodeResults, gamma):  # pragma: no cover - abstract
+    def gradient_many(self, thetas, results: EpisodeResults, gamma, state):  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def settings(self) -> tuple:
+        """What must be equal for learners to be planned and updated together."""
+        return (type(self),)
+
+    def plan(self, theta, rng):
+        """One learner's plan: ``(thetas (n, M), keys (n,))``."""
+        thetas, keys, state = self.plan_many(np.asarray(theta, dtype=np.float64)[None], [rng])
+        self._state = state
+        return thetas[0], keys
+
+    def gradient(self, theta, results: EpisodeResults, gamma):
+        """One learner's gradient (M,) from its episodes (n, ...), after :meth:`plan`."""
+        return self.gradient_many(np.asarray(theta, dtype=np.float64)[None], results.stacked(), gamma,
+                                  getattr(self, '_state', None))[0]
 
 
 class ExactGradient(GradientEstimator):
@@ -141,11 +174,14 @@ class ExactGradient(GradientEstimator):
             raise ValueError('gradient_fn must be callable: theta -> grad V(theta)')
         self.gradient_fn = gradient_fn
 
-    def plan(self, theta, rng):
-        return np.zeros((0, len(theta))), np.zeros(0, dtype=np.int64)
+    def settings(self):
+        return (type(self), self.gradient_fn)
 
-    def gradient(self, theta, results, gamma):
-        return np.asarray(self.gradient_fn(theta), dtype=np.float64)
+    def plan_many(self, thetas, rngs):
+        return np.zeros((len(thetas), 0, thetas.shape[-1])), np.zeros(0, dtype=np.int64), None
+
+    def gradient_many(self, thetas, results, gamma, state):
+        return np.stack([np.asarray(self.gradient_fn(theta), dtype=np.float64) for theta in thetas])
 
 
 class GradEst(GradientEstimator):
@@ -183,38 +219,39 @@ class GradEst(GradientEstimator):
         self.two_sided = bool(two_sided)
         self.common_random_numbers = bool(common_random_numbers)
         self.name = 'two-sided' if two_sided else 'paper'
-        self._u = None
+        self._state = None  # what plan() drew, for the next gradient() (the K = 1 form)
 
-    def plan(self, theta, rng):
-        m = len(theta)
-        u = unit_sphere(rng, self.runs, m)
-        self._u = u
+    def settings(self):
+        return (type(self), self.runs, self.rollouts, self.alpha, self.rescale, self.two_sided,
+                self.common_random_numbers)
+
+    def plan_many(self, thetas, rngs):
+        k, m = thetas.shape
+        u = np.stack([unit_sphere(rng, self.runs, m) for rng in rngs])  # (K, runs, M): each learner's own
         signs = (1.0, -1.0) if self.two_sided else (1.0,)
         ns, r = len(signs), self.rollouts
         # run i, sign s, rollout l plays theta + s*alpha*u_i (episode order: run, sign, rollout)
-        steps = (np.stack([s * self.alpha * u for s in signs], axis=1) if self.two_sided
-                 else (1.0 * self.alpha * u)[:, None, :])  # (runs, signs, M); the same floats either way
-        thetas = (theta + steps)[:, :, None, :].repeat(r, axis=2).reshape(-1, m)
+        steps = (np.stack([s * self.alpha * u for s in signs], axis=2) if self.two_sided
+                 else (1.0 * self.alpha * u)[:, :, None, :])  # (K, runs, signs, M); the same floats either way
+        planned = (thetas[:, None, None, :] + steps)[:, :, :, None, :].repeat(r, axis=3).reshape(k, -1, m)
         if self.common_random_numbers:
             # rollout l of +u and -u share a key; keys differ across runs and rollouts
             keys = np.broadcast_to(np.arange(self.runs)[:, None, None] * r + np.arange(r)[None, None, :],
                                    (self.runs, ns, r)).reshape(-1).astype(np.int64)
         else:
             keys = np.arange(self.runs * ns * r, dtype=np.int64)
-        return thetas, keys
+        return planned, keys, u
 
-    def gradient(self, theta, results, gamma):
-        m = len(theta)
-        returns = results.returns
-        u = self._u  # the directions drawn by plan() for this iteration
-        per_run = returns.reshape(self.runs, 2 if self.two_sided else 1, self.rollouts).mean(axis=2)
-        mr = 0.5 * (per_run[:, 0] - per_run[:, 1]) if self.two_sided else per_run[:, 0]
+    def gradient_many(self, thetas, results, gamma, state):
+        k, m = thetas.shape
+        u = state  # (K, runs, M): the directions plan_many drew for this iteration
+        per_run = results.returns.reshape(k, self.runs, 2 if self.two_sided else 1, self.rollouts).mean(axis=-1)
+        mr = 0.5 * (per_run[..., 0] - per_run[..., 1]) if self.two_sided else per_run[..., 0]  # (K, runs)
         # eq. (7): grad V ~ E[V(theta + alpha u) u] M / alpha, averaged over the runs
-        g = (mr[:, None] * u).mean(axis=0) * m / self.alpha
+        g = (mr[..., None] * u).mean(axis=-2) * m / self.alpha
         if self.rescale is not None:
-            norm = np.linalg.norm(g)
-            if norm > 0:
-                g = self.rescale * g / norm
+            norm = np.linalg.norm(g, axis=-1, keepdims=True)
+            g = np.divide(self.rescale * g, norm, out=g.copy(), where=norm > 0)
         return g
 
 
@@ -243,16 +280,19 @@ class ScoreFunction(GradientEstimator):
         self.episodes = _positive_int(episodes, 'episodes')
         self.baseline = bool(baseline) and self.episodes >= 2
 
-    def plan(self, theta, rng):
-        return np.repeat(np.asarray(theta)[None], self.episodes, axis=0), np.arange(self.episodes)
+    def settings(self):
+        return (type(self), self.episodes, self.baseline)
 
-    def gradient(self, theta, results, gamma):
-        p = softmax(theta)
-        m = len(theta)
+    def plan_many(self, thetas, rngs):
+        return np.repeat(thetas[:, None, :], self.episodes, axis=1), np.arange(self.episodes), None
+
+    def gradient_many(self, thetas, results, gamma, state):
+        p = softmax(thetas)[:, None, None, :]  # (K, 1, 1, M)
+        m = thetas.shape[-1]
         if results.selections is None:
             raise ValueError('the score estimator needs the selected controllers of every episode')
-        sel = np.asarray(results.selections, dtype=np.int64)
-        n, horizon = sel.shape
+        sel = np.asarray(results.selections, dtype=np.int64)  # (K, n, T)
+        n, horizon = sel.shape[-2:]
         played = sel >= 0
         sampled = played if results.sampled is None else np.asarray(results.sampled, dtype=bool) & played
         # score of each tick: e_m - pi (renormalised over the available controllers)
@@ -264,17 +304,18 @@ class ScoreFunction(GradientEstimator):
             # fully available ticks keep pi itself (no renormalising rounding)
             q = np.where(avail.all(axis=-1, keepdims=True), p, q)
         else:
-            q = np.broadcast_to(p, (n, horizon, m))
-        onehot = np.zeros((n, horizon, m))
+            q = np.broadcast_to(p, sel.shape + (m,))
+        onehot = np.zeros(sel.shape + (m,))
         np.put_along_axis(onehot, np.clip(sel, 0, m - 1)[..., None], 1.0, axis=-1)
         scores = (onehot - q) * sampled[..., None]
         if results.rewards is not None:
             rew = np.asarray(results.rewards, dtype=np.float64)
             disc = gamma ** np.arange(horizon)
             # reward-to-go G_t = sum_{t' >= t} gamma^t' r_t'
-            togo = np.cumsum((rew * disc)[:, ::-1], axis=1)[:, ::-1]
+            togo = np.cumsum((rew * disc)[..., ::-1], axis=-1)[..., ::-1]
         else:
-            togo = np.repeat(np.asarray(results.returns)[:, None], horizon, axis=1)
+            togo = np.repeat(np.asarray(results.returns)[..., None], horizon, axis=-1)
         if self.baseline:
-            togo = togo - (togo.sum(axis=0, keepdims=True) - togo) / (n - 1)
-        return (scores * togo[..., None]).sum(axis=1).mean(axis=0)
+            togo = togo - (togo.sum(axis=-2, keepdims=True) - togo) / (n - 1)
+        # sum over the ticks, mean over the episodes
+        return (scores * togo[..., None]).sum(axis=-2).mean(axis=-2)

@@ -26,7 +26,7 @@ from . import estimators as est
 from .policy import softmax, validate_probabilities, validate_theta
 from .streams import LEARNER, seed_sequence
 
-__all__ = ['RolloutPlan', 'PlanBatch', 'SoftmaxPG', 'ProjectionFreePG', 'theorem_5_1_step_size', 'make_learner']
+__all__ = ['RolloutPlan', 'PlanBatch', 'SoftmaxPG', 'ask_together', 'tell_together', 'ProjectionFreePG', 'theorem_5_1_step_size', 'make_learner']
 
 
 def theorem_5_1_step_size(gamma: float) -> float:
@@ -119,13 +119,23 @@ class _PlannedLearner:
 
     def _ensure_plan(self):
         if self._plan is None:
-            # Drawing the plan advances rng and next_key; a checkpoint taken while the plan is in
-            # progress must hold the state before it, so that resuming replays the same plan.
-            self._plan_start = (self.rng.bit_generator.state, self.next_key)  # a fresh dict
-            self._plan = self._make_plan()
-            self._asked = 0
-            self._told = 0
-            self._results = []
+            self._mark_plan_start()
+            self._install_plan(self._make_plan())
+
+    def _mark_plan_start(self):
+        # Drawing the plan advances rng and next_key; a checkpoint taken while the plan is in
+        # progress must hold the state before it, so that resuming replays the same plan.
+        self._plan_start = (self.rng.bit_generator.state, self.next_key)  # a fresh dict
+
+    def _install_plan(self, plan: PlanBatch):
+        self._plan = plan
+        self._asked = 0
+        self._told = 0
+        self._results = []
+
+    def _ready_to_update(self, n: int) -> bool:
+        """Every episode of the iteration was asked for (n of them) and none told yet."""
+        return self._plan is not None and len(self._plan) == n > 0 and self._asked == n and self._told == 0
 
     @property
     def episodes_per_update(self) -> int:
@@ -203,10 +213,9 @@ class _PlannedLearner:
         """Every episode told in this iteration, stacked (one part is used as it is: no copy)."""
         return est.EpisodeResults.concatenate(self._results)
 
-    def _finish_iteration(self, gradient, new_theta_probs, theta, results):
-        mean_return = float(np.mean(results.returns)) if len(results) else float('nan')
+    def _finish_iteration(self, gradient, new_theta_probs, theta, mean_return, episodes):
         record = UpdateRecord(self.iteration + 1, np.array(theta), np.array(new_theta_probs),
-                              np.asarray(gradient, dtype=np.float64), mean_return, len(results))
+                              np.asarray(gradient, dtype=np.float64), float(mean_return), int(episodes))
         self.history.append(record)
         self.iteration += 1
         self._plan = None
@@ -280,26 +289,66 @@ class SoftmaxPG(_PlannedLearner):
         self.estimator = estimator
         theta = np.broadcast_to(np.asarray(theta0, dtype=np.float64), (self.n_controllers,)).copy()
         self.theta = validate_theta(theta, 'theta0')
+        self._plan_state = None  # what the estimator drew with the plan, for its gradient
 
     @property
     def probabilities(self) -> np.ndarray:
         return softmax(self.theta)
 
     def _make_plan(self):
-        thetas, keys = self.estimator.plan(self.theta, self.rng)
-        base = self.next_key
-        self.next_key += int(keys.max()) + 1 if keys.size else 0
-        probs = softmax(thetas)  # one call for every episode of the iteration (same floats per row)
-        return PlanBatch(thetas, probs, base + np.asarray(keys, dtype=np.int64))
+        return SoftmaxPG._plans_together([self])[0]
 
     def _update(self):
-        results = self._told_results()
-        g = self.estimator.gradient(self.theta, results, self.gamma)
-        g = np.asarray(g, dtype=np.float64)
-        if not np.all(np.isfinite(g)):
-            raise FloatingPointError(f'gradient estimate is not finite: {g}')
-        self.theta = self.theta + self.learning_rate * g
-        return self._finish_iteration(g, softmax(self.theta), self.theta, results)
+        return SoftmaxPG._update_together([self], self._told_results().stacked())[0]
+
+    def _same_settings(self) -> tuple:
+        """Learners with equal keys can be planned and updated together (see ask_together)."""
+        return (SoftmaxPG, self.estimator.settings(), self.gamma, self.n_controllers)
+
+    @staticmethod
+    def _plans_together(learners) -> list[PlanBatch]:
+        """The next plan of each learner (same settings), drawn in one pass of their estimator.
+
+        Each learner draws from its own rng, in learner order; the arithmetic runs once on the
+        stacked (K, ...) arrays and gives every learner the floats it would get alone.
+        """
+        planned, keys, state = learners[0].estimator.plan_many(
+            np.stack([lr.theta for lr in learners]), [lr.rng for lr in learners])
+        probs = softmax(planned)  # every episode of every learner in one call (the same floats per row)
+        keys = np.asarray(keys, dtype=np.int64)
+        span = int(keys.max()) + 1 if keys.size else 0
+        plans = []
+        for k, lr in enumerate(learners):
+            lr._plan_state = None if state is None else state[k]
+            plans.append(PlanBatch(planned[k], probs[k], lr.next_key + keys))
+            lr.next_key += span
+        return plans
+
+    @staticmethod
+    def _update_together(learners, results: est.EpisodeResults) -> list[UpdateRecord]:
+        """theta <- theta + eta g for each learner (same settings), from results (K, n, ...).
+
+        Nothing changes if any learner's gradient is refused.
+        """
+        thetas = np.stack([lr.theta for lr in learners])
+        states = None if learners[0]._plan_state is None else np.stack([lr._plan_state for lr in learners])
+        g = np.asarray(learners[0].estimator.gradient_many(thetas, results, learners[0].gamma, states),
+                       dtype=np.float64)
+        finite = np.isfinite(g).all(axis=-1)
+        if not finite.all():
+            k = int(np.argmin(finite))
+            raise FloatingPointError(f'gradient estimate is not finite: {g[k]}'
+                                     + (f' (trial {learners[k].trial})' if len(learners) > 1 else ''))
+        rates = np.array([lr.learning_rate for lr in learners])[:, None]
+        new_thetas = thetas + rates * g
+        probs = softmax(new_thetas)
+        n = results.returns.shape[-1]
+        means = results.returns.mean(axis=-1) if n else np.full(len(learners), np.nan)
+        records = []
+        for k, lr in enumerate(learners):
+            lr.theta = new_thetas[k]
+            records.append(lr._finish_iteration(g[k], probs[k], new_thetas[k], means[k], n))
+        return records
 
     def _params_state(self):
         return {'theta': self.theta.tolist()}
@@ -363,13 +412,75 @@ class ProjectionFreePG(_PlannedLearner):
         new[leader] = 0.0
         new[leader] = 1.0 - new.sum()
         self.pi = validate_probabilities(np.clip(new, 0.0, 1.0) / np.clip(new, 0.0, 1.0).sum(), 'pi')
-        return self._finish_iteration(step, self.pi, self.pi, results)
+        return self._finish_iteration(step, self.pi, self.pi, results.returns.mean(), len(results))
 
     def _params_state(self):
         return {'pi': self.pi.tolist()}
 
     def _load_params(self, params):
         self.pi = validate_probabilities(np.asarray(params['pi']), 'checkpoint pi')
+
+
+def _runs_of_same_settings(learners, eligible):
+    """Consecutive runs [i, j) of eligible learners that share their settings (see SoftmaxPG)."""
+    runs, start, key = [], None, None
+    for i, lr in enumerate(list(learners) + [None]):
+        k = lr._same_settings() if lr is not None and isinstance(lr, SoftmaxPG) and eligible(lr) else None
+        if start is not None and (k is None or k != key):
+            runs.append((start, i))
+            start = None
+        if k is not None and start is None:
+            start, key = i, k
+    return runs
+
+
+def ask_together(learners) -> list[PlanBatch]:
+    """``ask_batch()`` of every learner (one per trial, the offline runner's batch).
+
+    Softmax learners with the same settings that start a new iteration are planned in one pass
+    (:meth:`SoftmaxPG._plans_together`): the plans each would draw alone, without paying numpy's
+    per-call overhead once per trial.
+    """
+    learners = list(learners)
+    for i, j in _runs_of_same_settings(learners, lambda lr: lr._plan is None):
+        group = learners[i:j]
+        for lr in group:
+            lr._mark_plan_start()
+        for lr, plan in zip(group, SoftmaxPG._plans_together(group)):
+            lr._install_plan(plan)
+    return [lr.ask_batch() for lr in learners]
+
+
+def tell_together(learners, bounds, returns, selections=None, rewards=None, sampled=None) -> list:
+    """``tell(...)`` every learner its rows ``bounds[t]:bounds[t+1]`` of the batch arrays.
+
+    Consecutive softmax learners with the same settings whose iteration is complete are updated in
+    one pass (:meth:`SoftmaxPG._update_together`), with the floats each would get alone; the others
+    are told one by one. Returns each learner's update record (or None).
+    """
+    learners = list(learners)
+    records = [None] * len(learners)
+    sizes = np.diff(np.asarray(bounds))
+    eligible = {id(lr) for lr, n in zip(learners, sizes) if lr._ready_to_update(int(n))}
+    done = set()
+    for i, j in _runs_of_same_settings(learners, lambda lr: id(lr) in eligible):
+        if len(set(sizes[i:j].tolist())) != 1:
+            continue  # (not possible with equal settings; told one by one below)
+        rows = slice(int(bounds[i]), int(bounds[j]))
+        whole = est.EpisodeResults(returns[rows], *(None if a is None else a[rows]
+                                                     for a in (selections, rewards, sampled)))
+        records[i:j] = SoftmaxPG._update_together(learners[i:j], whole.stacked(j - i))
+        done.update(range(i, j))
+    for t, lr in enumerate(learners):
+        if t in done:
+            continue
+        rows = slice(int(bounds[t]), int(bounds[t + 1]))
+        if rows.start == rows.stop:
+            records[t] = lr.tell([])
+        else:
+            records[t] = lr.tell(returns[rows], *(None if a is None else a[rows]
+                                                  for a in (selections, rewards, sampled)))
+    return records
 
 
 def make_learner(n_controllers: int, estimator: str = 'score', *, gamma: float = 0.9,

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .learners import ask_together, tell_together
 from .plant import BatchPlant, check_controllers, noise_stride
 from .policy import cumulative, sample_index
 from .streams import PLANT, SELECTION, BlockStream
@@ -215,37 +216,35 @@ class OfflineRunner:
         """Run one iteration of every learner; returns the list of their update records."""
         if len(learners) != len(self.plant_streams):
             raise ValueError(f'{len(learners)} learners for {len(self.plant_streams)} trials')
-        plans = [lr.ask_batch() for lr in learners]
-        probs, pnoise, unif, eps = [], [], [], []
+        plans = ask_together(learners)
         bounds = np.zeros(len(learners) + 1, dtype=np.int64)  # trial t owns rows bounds[t]:bounds[t+1]
-        for t, trial_plans in enumerate(plans):
-            n = len(trial_plans)
-            bounds[t + 1] = bounds[t] + n
-            if not n:
-                continue
-            keys = trial_plans.noise_keys
-            ids = self.episodes_done[t] + np.arange(n)
-            self.episodes_done[t] += n
-            pnoise.append(self.plant_streams[t].blocks(keys if self.common_random_numbers else ids))
-            unif.append(self.selection_streams[t].blocks(keys))
-            probs.append(trial_plans.probabilities)
-            eps.append(ids)
+        bounds[1:] = np.cumsum([len(p) for p in plans])
+        b = int(bounds[-1])
         batch = None
-        if probs:
-            batch = rollout(self.plant, self.controllers, np.concatenate(probs), self.episode_length,
-                            self.gamma, np.concatenate(pnoise), np.concatenate(unif),
-                            self.dwell_ticks, np.concatenate(eps))
+        if b:
+            # every trial's blocks drawn straight into its rows of the batch (no concatenation)
+            pnoise = np.empty((b, self.plant_streams[0].stride))
+            unif = np.empty((b, self.episode_length))
+            probs = np.empty((b, len(self.controllers)))
+            eps = np.empty(b, dtype=np.int64)
+            for t, trial_plans in enumerate(plans):
+                rows = slice(int(bounds[t]), int(bounds[t + 1]))
+                if rows.start == rows.stop:
+                    continue
+                ids = self.episodes_done[t] + np.arange(rows.stop - rows.start)
+                self.episodes_done[t] += rows.stop - rows.start
+                keys = trial_plans.noise_keys
+                self.plant_streams[t].blocks(keys if self.common_random_numbers else ids, out=pnoise[rows])
+                self.selection_streams[t].blocks(keys, out=unif[rows])
+                probs[rows] = trial_plans.probabilities
+                eps[rows] = ids
+            batch = rollout(self.plant, self.controllers, probs, self.episode_length, self.gamma, pnoise, unif,
+                            self.dwell_ticks, eps)
             self.env_steps += batch.steps
             owner = np.repeat(np.arange(len(learners)), np.diff(bounds))
             self.env_steps_per_trial += np.bincount(owner, weights=batch.lengths,
                                                     minlength=len(learners)).astype(np.int64)
-        records = []
-        for t, lr in enumerate(learners):
-            # each trial's episodes are one contiguous block of rows: slices, no copies
-            rows = slice(bounds[t], bounds[t + 1])
-            if rows.start == rows.stop:
-                records.append(lr.tell([]))
-                continue
-            records.append(lr.tell(batch.returns[rows], selections=batch.selections[rows],
-                                   rewards=batch.rewards[rows], sampled=batch.sampled[rows]))
-        return records
+        if batch is None:
+            return [lr.tell([]) for lr in learners]
+        # each trial's episodes are one contiguous block of rows: slices, no copies
+        return tell_together(learners, bounds, batch.returns, batch.selections, batch.rewards, batch.sampled)

@@ -47,17 +47,28 @@ class BlockStream:
         self._gen = np.random.Generator(self._bitgen)
         self.next_block = 0
 
-    def blocks(self, episodes, n: int | None = None) -> np.ndarray:
+    def blocks(self, episodes, out: np.ndarray | None = None) -> np.ndarray:
         """Blocks for the given episode indices, shape (len(episodes), stride).
 
         Consecutive indices starting at the next unread block are drawn with one call; any other
         index set is served by jumping, so shared (common-random-number) indices work too.
+        ``out`` (C-contiguous, that shape) receives the blocks instead of a new array, e.g. a
+        trial's rows of the runner's whole batch.
         """
         episodes = np.asarray(episodes, dtype=np.int64)
-        if self.stride == 0:
-            return np.zeros((episodes.size, 0))
-        if episodes.size == 0:
-            return np.zeros((0, self.stride))
+        if out is None:
+            out = np.empty((episodes.size, self.stride))
+        elif out.shape != (episodes.size, self.stride) or not out.flags.c_contiguous:
+            raise ValueError(f'out must be C-contiguous of shape {(episodes.size, self.stride)}, got {out.shape}')
+        if self.stride == 0 or episodes.size == 0:
+            return out
+        lo, hi = int(episodes[0]), int(episodes[-1])
+        if lo == self.next_block and hi - lo + 1 == episodes.size and (
+                episodes.size < 3 or np.array_equal(episodes, np.arange(lo, hi + 1))):
+            # the next blocks in order (the runner's common case): straight into out
+            self._gen.random(out=out)
+            self.next_block = hi + 1
+            return out
         lo, hi = int(episodes.min()), int(episodes.max())
         if lo < self.next_block:
             raise ValueError(f'block {lo} was already consumed (next is {self.next_block})')
@@ -65,7 +76,8 @@ class BlockStream:
         self._bitgen.advance((lo - self.next_block) * self.stride)
         span = self._gen.random((hi - lo + 1, self.stride))
         self.next_block = hi + 1
-        return span[episodes - lo]
+        np.take(span, episodes - lo, axis=0, out=out)
+        return out
 
 
 class EpisodeStream:

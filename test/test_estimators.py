@@ -225,11 +225,11 @@ def test_gradest_formula_and_rescale():
     theta = np.zeros(2)
     e = est.GradEst(runs=2, rollouts=2, alpha=0.1, rescale=10.0)
     e.plan(theta, np.random.default_rng(0))
-    u = e._u
+    u = e._state[0]  # the directions plan() drew
     returns = [1.0, 3.0, -1.0, 0.0]
     e_plain = est.GradEst(runs=2, rollouts=2, alpha=0.1)
     e_plain.plan(theta, np.random.default_rng(0))  # same rng seed: the same directions
-    np.testing.assert_array_equal(e_plain._u, u)
+    np.testing.assert_array_equal(e_plain._state[0], u)
     g = e_plain.gradient(theta, est.EpisodeResults(np.array(returns)), 0.9)
     expected = (2.0 * u[0] + (-0.5) * u[1]) / 2 * 2 / 0.1  # mean_i mr(i) u_i * M / alpha
     np.testing.assert_allclose(g, expected, rtol=1e-12)

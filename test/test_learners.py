@@ -2,6 +2,7 @@
 ask/tell bookkeeping, determinism, checkpoints, Algorithm 2 and argument validation."""
 from __future__ import annotations
 
+import copy
 import json
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 
 from improper_mixer import estimators as est
 from improper_mixer.exact import FiniteMDP, TabularController, evaluate, value, value_and_gradient
-from improper_mixer.learners import (ProjectionFreePG, SoftmaxPG, make_learner,
+from improper_mixer.learners import (ProjectionFreePG, SoftmaxPG, ask_together, make_learner, tell_together,
                                      theorem_5_1_step_size)
 from improper_mixer.policy import softmax
 from improper_mixer.rollout import OfflineRunner
@@ -403,3 +404,35 @@ def test_validation_errors_name_the_parameter():
     lr = SoftmaxPG(2, est.ExactGradient(lambda th: np.array([np.nan, 0.0])), learning_rate=0.1)
     with pytest.raises(FloatingPointError):
         lr.tell([])
+
+
+def test_learners_planned_and_updated_together_match_one_by_one():
+    """ask_together / tell_together (the offline runner's batch of trials) give every learner the
+    plans and updates it gets alone, bit for bit, whatever mix of settings is in the batch."""
+    # consecutive equal settings are batched (learning rates may differ), the others told alone
+    settings = [dict(estimator='paper', runs=3, rollouts=4), dict(estimator='paper', runs=3, rollouts=4, learning_rate=0.2),
+                dict(estimator='score', episodes=10), dict(estimator='paper', runs=3, rollouts=4, learning_rate=0.3),
+                dict(estimator='two-sided', runs=2, rollouts=3), dict(estimator='two-sided', runs=2, rollouts=3)]
+    together = [make_learner(3, gamma=0.9, seed=4, trial=t, **{'learning_rate': 0.1, **kw})
+                for t, kw in enumerate(settings)]
+    alone = copy.deepcopy(together)
+    rng = np.random.default_rng(0)
+    horizon = 7
+    for _ in range(3):
+        plans = ask_together(together)
+        reference = [lr.ask_batch() for lr in alone]
+        for p, q in zip(plans, reference):
+            assert p.thetas.tobytes() == q.thetas.tobytes() and p.probabilities.tobytes() == q.probabilities.tobytes()
+            assert p.noise_keys.tolist() == q.noise_keys.tolist()
+        bounds = np.concatenate([[0], np.cumsum([len(p) for p in plans])])
+        b = int(bounds[-1])
+        returns, rewards = rng.standard_normal(b), rng.standard_normal((b, horizon))
+        selections, sampled = rng.integers(0, 3, (b, horizon)), rng.random((b, horizon)) < 0.8
+        records = tell_together(together, bounds, returns, selections, rewards, sampled)
+        for t, lr in enumerate(alone):
+            rows = slice(bounds[t], bounds[t + 1])
+            ref = lr.tell(returns[rows], selections=selections[rows], rewards=rewards[rows], sampled=sampled[rows])
+            assert records[t].theta.tobytes() == ref.theta.tobytes()
+            assert records[t].gradient.tobytes() == ref.gradient.tobytes()
+            assert records[t].mean_return == ref.mean_return and records[t].episodes == ref.episodes
+    assert [lr.theta.tobytes() for lr in together] == [lr.theta.tobytes() for lr in alone]

@@ -160,14 +160,17 @@ def play_like_ros(mdp, controllers, learners, T, gamma, seed, iterations, dwell=
     return all_returns
 
 
-def spy_returns(learner):
+def spy_batches(monkeypatch):
+    """Record the returns of every batch the offline runner rolls out (trials side by side)."""
+    import improper_mixer.rollout as rollout_module
     log = []
-    tell = learner.tell
+    play = rollout_module.rollout
 
-    def spying_tell(returns, **kwargs):
-        log.append(np.array(returns, dtype=np.float64))
-        return tell(returns, **kwargs)
-    learner.tell = spying_tell
+    def spying_rollout(*args, **kwargs):
+        batch = play(*args, **kwargs)
+        log.append(batch.returns.copy())
+        return batch
+    monkeypatch.setattr(rollout_module, 'rollout', spying_rollout)
     return log
 
 
@@ -176,9 +179,13 @@ def history(learner):
 
 
 @pytest.mark.parametrize('case', [
-    ('chain', 'score', 1), ('chain', 'two-sided', 2), ('random', 'score', 3), ('random', 'paper', 1)])
-def test_offline_runner_is_bit_identical_to_one_episode_at_a_time(case):
-    problem, estimator, dwell = case
+    ('chain', 'score', 1, 6), ('chain', 'two-sided', 2, 6), ('random', 'score', 3, 6), ('random', 'paper', 1, 6),
+    # >= 8 episodes with random rewards: sums over episodes are pairwise in numpy, so any
+    # difference in how the batch and the single learner lay out their arrays would show
+    ('random', 'score', 1, 12)])
+def test_offline_runner_is_bit_identical_to_one_episode_at_a_time(case, monkeypatch):
+    """The runner plans and updates its trials together; each gets the floats it gets alone."""
+    problem, estimator, dwell, episodes = case
     if problem == 'chain':
         mdp = chain_mdp(0.9)
         K, controllers = chain_controllers()
@@ -188,9 +195,9 @@ def test_offline_runner_is_bit_identical_to_one_episode_at_a_time(case):
         controllers = controllers_of(K)
         T, theta0 = 25, 1.0
     M = len(controllers)
-    kw = dict(gamma=mdp.gamma, learning_rate=0.5, runs=3, rollouts=2, episodes=6, theta0=theta0)
+    kw = dict(gamma=mdp.gamma, learning_rate=0.5, runs=3, rollouts=2, episodes=episodes, theta0=theta0)
     offline = [make_learner(M, estimator, seed=9, trial=t, **kw) for t in range(2)]
-    logs = [spy_returns(lr) for lr in offline]
+    batches = spy_batches(monkeypatch)
     runner = OfflineRunner(mdp, controllers, T, mdp.gamma, seed=17, n_trials=2, dwell_ticks=dwell,
                            common_random_numbers=False)
     iterations = 4
@@ -199,6 +206,8 @@ def test_offline_runner_is_bit_identical_to_one_episode_at_a_time(case):
     online = [make_learner(M, estimator, seed=9, trial=t, **kw) for t in range(2)]
     ros_returns = play_like_ros(mdp, controllers, online, T, mdp.gamma, seed=17, iterations=iterations,
                                 dwell=dwell)
+    per_trial = offline[0].episodes_per_update  # trial t owns rows [t n, (t+1) n) of each batch
+    logs = [[b[t * per_trial:(t + 1) * per_trial] for b in batches] for t in range(2)]
     for t in range(2):
         batch_returns = np.concatenate(logs[t])
         assert batch_returns.tobytes() == ros_returns[t].tobytes()        # bit-identical returns
@@ -212,21 +221,20 @@ def test_offline_runner_is_bit_identical_to_one_episode_at_a_time(case):
     assert not np.allclose(offline[0].theta, np.broadcast_to(np.asarray(theta0, float), (M,)))
 
 
-def test_common_random_numbers_share_plant_blocks_by_key():
+def test_common_random_numbers_share_plant_blocks_by_key(monkeypatch):
     """With common_random_numbers=True two episodes with the same key replay the same episode."""
     mdp = chain_mdp(0.9)
     K, controllers = chain_controllers()
     lr = make_learner(2, 'two-sided', gamma=0.9, runs=4, rollouts=3, alpha=1e-9, seed=1, learning_rate=1.0)
-    log = spy_returns(lr)
+    log = spy_batches(monkeypatch)
     OfflineRunner(mdp, controllers, 80, 0.9, seed=2, common_random_numbers=True).iterate([lr])
     r = log[0].reshape(4, 2, 3)  # (run, sign, rollout); theta +- 1e-9 u: same selections
     np.testing.assert_array_equal(r[:, 0], r[:, 1])
     assert lr.history[-1].gradient.tolist() == [0.0, 0.0]
     # without plant sharing the +u and -u episodes differ
     lr2 = make_learner(2, 'two-sided', gamma=0.9, runs=4, rollouts=3, alpha=1e-9, seed=1, learning_rate=1.0)
-    log2 = spy_returns(lr2)
     OfflineRunner(mdp, controllers, 80, 0.9, seed=2, common_random_numbers=False).iterate([lr2])
-    r2 = log2[0].reshape(4, 2, 3)
+    r2 = log[1].reshape(4, 2, 3)
     assert not np.array_equal(r2[:, 0], r2[:, 1])
 
 
