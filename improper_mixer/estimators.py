@@ -122,10 +122,16 @@ class EpisodeResults:
         return cls(np.concatenate([p.returns for p in parts]), selections, joined('rewards'), sampled, available)
 
 
-def unit_sphere(rng: np.random.Generator, n: int, dim: int) -> np.ndarray:
-    """n directions uniform on the unit sphere S^{dim-1} (normalised Gaussians)."""
-    u = rng.standard_normal((n, dim))
-    return u / np.linalg.norm(u, axis=1, keepdims=True)
+def unit_sphere(rngs, n: int, dim: int) -> np.ndarray:
+    """n directions uniform on the unit sphere S^{dim-1} (normalised Gaussians).
+
+    ``rngs`` is one Generator (result (n, dim)) or a sequence of K of them (result (K, n, dim),
+    each learner's directions from its own generator, normalised in one pass).
+    """
+    if isinstance(rngs, np.random.Generator):
+        return unit_sphere([rngs], n, dim)[0]
+    u = np.stack([rng.standard_normal((n, dim)) for rng in rngs])
+    return u / np.linalg.norm(u, axis=-1, keepdims=True)
 
 
 def _positive_int(value, name):
@@ -227,7 +233,7 @@ class GradEst(GradientEstimator):
 
     def plan_many(self, thetas, rngs):
         k, m = thetas.shape
-        u = np.stack([unit_sphere(rng, self.runs, m) for rng in rngs])  # (K, runs, M): each learner's own
+        u = unit_sphere(rngs, self.runs, m)  # (K, runs, M): each learner's own
         signs = (1.0, -1.0) if self.two_sided else (1.0,)
         ns, r = len(signs), self.rollouts
         # run i, sign s, rollout l plays theta + s*alpha*u_i (episode order: run, sign, rollout)

@@ -154,7 +154,7 @@ class _PlannedLearner:
     def ask_batch(self) -> PlanBatch:
         """Every episode of the current iteration not yet asked for (the offline batch path)."""
         self._ensure_plan()
-        plans = self._plan[self._asked:]
+        plans = self._plan[self._asked:] if self._asked else self._plan
         self._asked = len(self._plan)
         return plans
 
