@@ -22,8 +22,16 @@ between them, so process start-up and discovery are not counted. The bare loop t
 after a warm-up. Prints the figures and the ratios graph/bare (target >= 0.5); with ``--json``
 the last line is one JSON object with all of them. ``--protocol`` also times a bare loop that
 carries the protocol's other traffic (reward, /clock read by the controllers and the mixer, the
-state read by the mixer, mixer/selected) with no-op callbacks: graph / that figure is the cost of
-our nodes' Python alone.
+state read by the mixer, mixer/selected) with no-op callbacks. The bare nodes take and publish
+Python messages (rclpy deserialises every one), ours read and write the bytes
+(improper_mixer/cdr.py), so graph / that figure can exceed 1: it is the cost of our nodes' Python
+against that of message objects.
+
+Measured here (3000 ticks, medians of 3, queues-equal): processes 938 vs 1400 ticks/s (0.69x),
+one process 4092 vs 5921 (0.71x); other runs gave 0.63-0.65x and 0.59-0.62x, and the graph in one
+process ran at 1.2x the bare loop carrying the whole protocol. Before the mixer read and forwarded
+the bytes (it deserialised state, reward and both commands and serialised two messages per tick)
+the same runs gave 0.45-0.51x and 0.42-0.44x.
 
 Executors (``--executor``, default: the nodes' default, the EventsExecutor): measured here, the
 rclpy SingleThreadedExecutor made the scenario graph about 2x slower with separate processes and

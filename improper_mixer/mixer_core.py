@@ -20,7 +20,8 @@ from .policy import cumulative, sample_index
 from .rollout import accumulate_return
 from .streams import SELECTION, EpisodeStream
 
-__all__ = ['MixerConfig', 'InputConfig', 'EpisodePlayer', 'command_values', 'command_is_valid']
+__all__ = ['MixerConfig', 'InputConfig', 'EpisodePlayer', 'command_values', 'command_is_valid',
+           'numbers_are_valid']
 
 MODES = ('lockstep', 'realtime')
 
@@ -194,7 +195,13 @@ def command_values(msg) -> list:
 
 def command_is_valid(msg, limit: float = math.inf) -> tuple:
     """(ok, reason): a command is forwarded only if every number is finite and within +-limit."""
-    for v in command_values(msg):
+    return numbers_are_valid(command_values(msg), limit)
+
+
+def numbers_are_valid(values, limit: float = math.inf) -> tuple:
+    """(ok, reason) of a command's numbers (:func:`command_values`, or read from its bytes by
+    :data:`improper_mixer.cdr.NUMBER_READERS`): ok if every one is finite and within +-limit."""
+    for v in values:
         if not math.isfinite(v):
             return False, f'non-finite value {v}'
         if abs(v) > limit:
@@ -233,17 +240,36 @@ class EpisodePlayer:
         self.available = np.ones((self.T, self.m), dtype=bool)
         self.done = False
         self.terminated = False
-        self._drawn = None
+        # The episode's selection uniforms, drawn a block of T at a time (the same numbers, bit for
+        # bit, as one draw per tick) with the controller each picks from the unmasked CDF: one
+        # vectorised sample_index per block instead of numpy calls on every tick.
+        self._uniforms = []
+        self._picks = []
+        self._used = 0        # uniforms used: select() takes the next one
+        self._pick = None     # the unmasked pick of this tick's uniform (None once u is rescaled)
+        self._drawn = None    # the CDF this tick's fresh draw came from (None: no fresh draw)
+
+    def _draw_block(self) -> None:
+        block = self.stream.draw(self.T)
+        self._uniforms += block.tolist()
+        # sample_index is elementwise over a batch of uniforms: the same pick as u by u
+        self._picks += sample_index(self.cdf, block).tolist()
 
     def select(self, available=None) -> int:
-        """The controller for this tick; ``available`` masks controllers with no fresh command.
+        """The controller for this tick; ``available`` masks controllers with no fresh command
+        (None: every controller is available).
 
         One uniform is drawn every tick (so the stream stays aligned with the offline blocks). A
         controller is drawn afresh every ``dwell_ticks`` ticks, or earlier when the held one is
         unavailable; with a mask the draw uses softmax renormalised over the available
         controllers. Returns -1 when none is available (the node then sends its safe command).
         """
-        self.u = float(self.stream.draw(1)[0])
+        k = self._used
+        if k == len(self._uniforms):
+            self._draw_block()
+        self._used = k + 1
+        self.u = self._uniforms[k]
+        self._pick = self._picks[k]
         self._drawn = None
         return self._choose(available, (self.t % self.dwell == 0) or self.current < 0)
 
@@ -257,34 +283,40 @@ class EpisodePlayer:
         redraw to the CDF neighbour of the unusable controller).
         """
         if self._drawn is not None:
-            lo, hi = self._drawn
+            cdf, c, u = self._drawn, self.current, self.u
+            # the CDF interval the draw came from (the last index with positive probability owns
+            # everything up to 1, see sample_index)
+            lo = float(cdf[c - 1]) if c > 0 else 0.0
+            hi = float(cdf[c]) if u < cdf[c] else 1.0
             if hi > lo:
-                self.u = min(max((self.u - lo) / (hi - lo), 0.0), math.nextafter(1.0, 0.0))
+                self.u = min(max((u - lo) / (hi - lo), 0.0), math.nextafter(1.0, 0.0))
+                self._pick = None
         self._drawn = None
         return self._choose(available, True)
 
     def _choose(self, available, due: bool) -> int:
         u, t = self.u, self.t
-        avail = np.ones(self.m, dtype=bool) if available is None else np.asarray(available, dtype=bool)
-        self.available[t] = avail
-        if not avail.any():
-            self.current = -1
-            self.selections[t] = -1
-            return -1
-        fresh_draw = due or not avail[self.current]
-        if fresh_draw:
-            if avail.all():
+        if available is None:
+            everyone = True
+            self.available[t] = True
+        else:
+            avail = np.asarray(available, dtype=bool)
+            self.available[t] = avail
+            if not avail.any():
+                self.current = -1
+                self.selections[t] = -1
+                return -1
+            everyone = bool(avail.all())
+        if due or not (everyone or avail[self.current]):  # a fresh draw
+            if everyone:
                 cdf = self.cdf
+                self.current = self._pick if self._pick is not None else int(sample_index(cdf, u))
             else:
                 q = self.plan.probabilities * avail
                 cdf = cumulative(q / q.sum())
-            self.current = int(sample_index(cdf, u))
+                self.current = int(sample_index(cdf, u))
             self.sampled[t] = True
-            # the CDF interval the draw came from (the last index with positive probability owns
-            # everything up to 1, see sample_index)
-            lo = float(cdf[self.current - 1]) if self.current > 0 else 0.0
-            hi = float(cdf[self.current]) if u < cdf[self.current] else 1.0
-            self._drawn = (lo, hi)
+            self._drawn = cdf
         self.selections[t] = self.current
         return self.current
 

@@ -16,6 +16,19 @@ Modes
     latest command if it is younger than the controller's timeout (any message type, stamped
     or not).
 
+Messages
+    Every input (state, reward, each controller's command) is subscribed serialized
+    (``raw=True``), and a command is forwarded as the very bytes its controller sent
+    (``Publisher.publish(bytes)``): the plant and a recorder get exactly the controller's message.
+    For the demo plants' command types (``sensor_msgs/msg/JointState``,
+    ``geometry_msgs/msg/WrenchStamped``) the stamp and every float are read straight from the bytes
+    (:data:`improper_mixer.cdr.NUMBER_READERS`); any other ``command_type`` is deserialised to
+    validate it (:func:`~improper_mixer.mixer_core.command_values`). Both give the same numbers in
+    the same order, so the same commands are rejected with the same reason. The state's stamp is
+    read from the bytes for any type whose header is its first field, the reward is parsed as a
+    JointState, and ``~/selected`` is packed from a fixed layout per controller. Deserialising
+    four messages and serialising two per tick was most of the mixer's time per tick.
+
 Faults (fail safe, say what happened, lose no learning)
     Dead or stale controller. In lockstep a controller's ``timeout`` is wall time (the steady
     clock, not sim time) from the moment the mixer received the tick's state: if the selected
@@ -64,6 +77,7 @@ import os
 import sys
 import tempfile
 import time
+from functools import partial
 
 import numpy as np
 import rclpy
@@ -75,13 +89,15 @@ from rclpy.exceptions import (InvalidParameterTypeException, ParameterException,
                                ParameterUninitializedException)
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray, MultiArrayDimension
 from std_srvs.srv import Trigger
 
-from .mixer_core import EpisodePlayer, MixerConfig, command_is_valid
-from .ros_types import message_class
+from .cdr import NUMBER_READERS, STAMP, JointStatePacker, parse_joint_state, stamp_reader
+from .mixer_core import EpisodePlayer, MixerConfig, command_values, numbers_are_valid
+from .ros_types import message_class, type_name
 from .ros_util import LATCHED_QOS, STREAM_QOS, fail, set_stamp, spin, stamp_ns
 from .scenarios import MIXER_DEFAULTS, learner_from_params
 
@@ -132,6 +148,12 @@ class MixerNode(Node):
             raise ValueError(f"parameter 'mode' is lockstep but command_type {cfg.command_type} has no "
                              "header to match ticks by stamp; use mode: realtime")
         state_cls = _typed('state_type', cfg.state_type)
+        # Every input is subscribed serialized (raw) and a command is forwarded as the bytes it came
+        # in: a command of a type whose layout improper_mixer.cdr knows (the demo plants' types) is
+        # validated on the numbers read from its bytes, any other type is deserialised for that.
+        self._command_numbers = NUMBER_READERS.get(type_name(self.command_cls), self._deserialized_numbers)
+        self._state_stamp = stamp_reader(state_cls)
+        self.lockstep = cfg.mode == 'lockstep'
         self.learner = learner_from_params(self.m, cfg.learner_params())
         self.player = EpisodePlayer(self.m, cfg.episode_length, cfg.gamma, cfg.seed, cfg.dwell_ticks)
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -142,15 +164,16 @@ class MixerNode(Node):
         self.theta_history = [self.learner.theta.tolist()]
         self.probability_history = [self.learner.probabilities.tolist()]
         self.mean_returns = []
-        self.selection_counts = np.zeros(self.m, dtype=np.int64)
-        self.rejected = np.zeros(self.m, dtype=np.int64)
-        self.missed = np.zeros(self.m, dtype=np.int64)
-        self.received = np.zeros(self.m, dtype=np.int64)
+        # per-controller counters (Python ints: a numpy element update costs more than a tick's logic)
+        self.selection_counts = [0] * self.m
+        self.rejected = [0] * self.m
+        self.missed = [0] * self.m
+        self.received = [0] * self.m
         self.last_rx = [None] * self.m      # steady ns of the last valid command
         self.last_rx_node = [None] * self.m  # node-clock ns (realtime freshness)
-        self.latest = [None] * self.m       # (stamp_ns, msg or None if rejected)
+        self.latest = [None] * self.m       # (stamp_ns, serialized command or None if rejected)
         self.reject_reason = [''] * self.m  # why its latest command was rejected ('' if it was not)
-        self.dead = np.zeros(self.m, dtype=bool)
+        self.dead = [False] * self.m        # masked: missed a tick's deadline
         self.safe_commands = 0
         self.exit_code = 0
         self.done = Future()
@@ -163,18 +186,14 @@ class MixerNode(Node):
         self.pub_probs = self.create_publisher(Float64MultiArray, '~/probabilities', LATCHED_QOS)
         self.pub_progress = self.create_publisher(JointState, '~/progress', LATCHED_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self._selected_msgs = []
-        for i, n in enumerate(self.names):
-            msg = JointState()
-            msg.name = [n]
-            msg.position = [float(i)]
-            self._selected_msgs.append(msg)
+        # ~/selected of controller i: name=[its name], position=[i], packed with the tick's stamp
+        self._selected_packers = [JointStatePacker([n], 1) for n in self.names]
 
-        # subscriptions
-        self.sub_state = self.create_subscription(state_cls, cfg.state_topic, self._on_state, STREAM_QOS)
-        self.create_subscription(JointState, cfg.reward_topic, self._on_reward, STREAM_QOS)
+        # subscriptions (serialized: see above; the reward is a JointState, parsed from its bytes)
+        self.sub_state = self.create_subscription(state_cls, cfg.state_topic, self._on_state, STREAM_QOS, raw=True)
+        self.create_subscription(JointState, cfg.reward_topic, self._on_reward, STREAM_QOS, raw=True)
         for i, inp in enumerate(cfg.inputs):
-            self.create_subscription(self.command_cls, inp.topic, lambda msg, i=i: self._on_command(i, msg), STREAM_QOS)
+            self.create_subscription(self.command_cls, inp.topic, partial(self._on_command, i), STREAM_QOS, raw=True)
         self.locked = False
         self.last_lock_rx = None
         if cfg.lock_topic:
@@ -343,11 +362,12 @@ class MixerNode(Node):
             return
         self._call_reset()
 
-    def _on_state(self, msg):
-        s = stamp_ns(msg.header.stamp) if hasattr(msg, 'header') else 0
+    def _on_state(self, buf):
+        s = self._state_stamp(buf)
         self.last_plant_rx = time.monotonic_ns()
-        self.last_state_stamp = max(self.last_state_stamp, s)
-        if self.cfg.mode != 'lockstep':
+        if s > self.last_state_stamp:
+            self.last_state_stamp = s
+        if not self.lockstep:
             return
         if self.phase == 'resetting':
             self.pending_state = s
@@ -365,17 +385,21 @@ class MixerNode(Node):
         self.tick_stamp = s
         self.forwarded = False
         self.tick_t0 = time.monotonic_ns()
-        self.selected = self.player.select(~self.dead)
+        self.selected = self.player.select(np.logical_not(self.dead) if any(self.dead) else None)
         self._after_selection()
 
     def _after_selection(self):
         if self.selected < 0:
             self._stall()
             return
-        sel = self._selected_msgs[self.selected]
-        set_stamp(sel.header.stamp, self.tick_stamp)
-        self.pub_selected.publish(sel)
+        self._publish_selected(self.tick_stamp)
         self._try_forward()
+
+    def _publish_selected(self, s):
+        """``~/selected`` for this tick's controller, stamped ``s`` (ns)."""
+        i = self.selected
+        sec, nanosec = divmod(s, 1_000_000_000)
+        self.pub_selected.publish(self._selected_packers[i].pack(sec, nanosec, (float(i),)))
 
     def _try_forward(self):
         i = self.selected
@@ -395,7 +419,7 @@ class MixerNode(Node):
         self.selection_counts[i] += 1
 
     def _mask_and_redraw(self, i):
-        avail = ~self.dead
+        avail = np.logical_not(self.dead)
         avail[i] = False
         for j in range(self.m):  # a controller whose command for this tick was rejected is out too
             if self.latest[j] is not None and self.latest[j][0] == self.tick_stamp and self.latest[j][1] is None:
@@ -428,9 +452,14 @@ class MixerNode(Node):
     def _sent(self, msg):
         self.sent_cmd, self.sent_t0, self.resends = msg, time.monotonic_ns(), 0
 
-    def _on_command(self, i, msg):
-        s = stamp_ns(msg.header.stamp) if self.stamped else 0
-        ok, reason = command_is_valid(msg, self.cfg.command_limit)
+    def _deserialized_numbers(self, buf):
+        """(stamp ns, numbers) of a command of a type cdr has no reader for, through rclpy."""
+        msg = deserialize_message(buf, self.command_cls)
+        return (stamp_ns(msg.header.stamp) if self.stamped else 0), command_values(msg)
+
+    def _on_command(self, i, buf):
+        s, numbers = self._command_numbers(buf)
+        ok, reason = numbers_are_valid(numbers, self.cfg.command_limit)
         if not ok:
             self.rejected[i] += 1
             self.reject_reason[i] = reason
@@ -438,11 +467,12 @@ class MixerNode(Node):
                                    throttle_duration_sec=1.0)
             self.latest[i] = (s, None)
         else:
-            self.latest[i] = (s, msg)
+            self.latest[i] = (s, buf)
             self.reject_reason[i] = ''
             self.received[i] += 1
             self.last_rx[i] = time.monotonic_ns()
-            self.last_rx_node[i] = self.get_clock().now().nanoseconds
+            if not self.lockstep:  # the freshness of realtime mode (node clock); lockstep matches by stamp
+                self.last_rx_node[i] = self.get_clock().now().nanoseconds
             if self.dead[i]:
                 self.get_logger().info(f'controller {self.names[i]!r} is back')
             self.dead[i] = False
@@ -450,19 +480,23 @@ class MixerNode(Node):
                 self.get_logger().info(f'controller {self.names[i]!r} is live again: replaying the interrupted episode')
                 self._start_episode()
                 return
-        if self.phase == 'running' and i == self.selected and self.cfg.mode == 'lockstep':
+        if self.phase == 'running' and i == self.selected and self.lockstep:
             self._try_forward()
 
-    def _on_reward(self, msg):
+    def _on_reward(self, buf):
         self.last_plant_rx = time.monotonic_ns()
-        reward = float(msg.position[0])
-        terminated = len(msg.position) > 1 and msg.position[1] > 0.5
-        if self.cfg.mode == 'realtime':
+        stamp, position, _, _ = parse_joint_state(buf)
+        reward = float(position[0])
+        terminated = len(position) > 1 and position[1] > 0.5
+        if not self.lockstep:
             if self.phase == 'running':
                 self.reward_acc += reward
                 self.reward_term = self.reward_term or terminated
             return
-        if self.phase != 'running' or not self.awaiting_reward or stamp_ns(msg.header.stamp) != self.tick_stamp:
+        if self.phase != 'running' or not self.awaiting_reward:
+            return
+        sec, nanosec = STAMP.unpack(stamp)
+        if sec * 1_000_000_000 + nanosec != self.tick_stamp:
             return
         self.awaiting_reward = False
         self.ticks += 1
@@ -494,9 +528,7 @@ class MixerNode(Node):
         if self.selected < 0:
             self._send_safe(now)
             return
-        sel = self._selected_msgs[self.selected]
-        set_stamp(sel.header.stamp, now)
-        self.pub_selected.publish(sel)
+        self._publish_selected(now)
         self.pub_cmd.publish(self.latest[self.selected][1])
         self.selection_counts[self.selected] += 1
 
@@ -666,9 +698,9 @@ class MixerNode(Node):
             'episodes': self.episodes,
             'seed': self.cfg.seed,
             'estimator': self.cfg.estimator,
-            'selection_counts': self.selection_counts.tolist(),
-            'rejected_commands': self.rejected.tolist(),
-            'missed_ticks': self.missed.tolist(),
+            'selection_counts': list(self.selection_counts),
+            'rejected_commands': list(self.rejected),
+            'missed_ticks': list(self.missed),
             'safe_commands': self.safe_commands,
             'exit_code': self.exit_code,
         }

@@ -89,7 +89,7 @@ def rollout(plant: BatchPlant, controllers, probabilities, episode_length: int, 
     cdf = cumulative(probabilities)
     # Every controller draw of the episode at once: sample_index compares each uniform with its
     # own episode's table, so drawing all ticks in one call gives the same indices as one call
-    # per tick (the mixer node draws them one tick at a time from the same uniforms).
+    # per tick (the mixer node uses them one tick at a time, from the same uniforms).
     draw_uniforms = selection_uniforms[:, ::dwell_ticks]  # a view: the uniforms of the draw ticks
     drawn = sample_index(np.broadcast_to(cdf[:, None, :], draw_uniforms.shape + (m,)), draw_uniforms)  # (B, draws)
     # The loop does only what needs the previous tick: act, select, step. Everything that can be

@@ -72,7 +72,7 @@ class ControllerNode(Node):
 
     def _on_state(self, buf) -> None:
         # serialized in, serialized out (node_common): the stamp's 8 bytes are copied as they came
-        stamp, position, velocity = parse_joint_state(buf)
+        stamp, position, velocity, _ = parse_joint_state(buf)
         if self.kind == 'queue' and len(position) != self.state_dim and len(position) > 0:
             self._resize(len(position))
         if not self.codec.decode(position, velocity, self._state):

@@ -17,13 +17,16 @@ from __future__ import annotations
 
 import array
 import math
-import struct
 
 import numpy as np
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.parameter import Parameter
 
+# The raw CDR codecs live in improper_mixer.cdr (the mixer reads the same messages); re-exported.
+from improper_mixer.cdr import STAMP as _STAMP
+from improper_mixer.cdr import (JointStatePacker, WrenchPacker, pack_clock, parse_joint_state,  # noqa: F401
+                                parse_wrench_force_x)
 from improper_mixer.ros_util import (CLOCK_QOS, DEFAULT_EXECUTOR, LATCHED_QOS, STREAM_QOS,  # noqa: F401
                                      make_executor, spin_nodes, stamp_ns)
 
@@ -32,172 +35,14 @@ __all__ = ['STREAM_QOS', 'LATCHED_QOS', 'CLOCK_QOS', 'PLANT_COMMAND_TYPES', 'CON
            'WrenchPacker', 'pack_clock', 'parse_joint_state', 'parse_wrench_force_x', 'declare_defaults',
            'parameters_dict', 'make_executor', 'spin_nodes', 'run_node', 'stamp_ns', 'DEFAULT_EXECUTOR']
 
-# QoS, executors and the spin loop are shared with the mixer (improper_mixer.ros_util).
+# QoS, executors and the spin loop are shared with the mixer (improper_mixer.ros_util). The hot loop
+# reads and writes serialized messages (subscriptions with raw=True, publish(bytes)) through
+# improper_mixer.cdr; the codecs below map them to the models' rows.
 
 # Command message type by plant kind (what the plant subscribes to) and by controller kind.
 PLANT_COMMAND_TYPES = {'cartpole': 'geometry_msgs/msg/WrenchStamped', 'two_queues': 'sensor_msgs/msg/JointState',
                        'path_graph': 'sensor_msgs/msg/JointState'}
 CONTROLLER_COMMAND_TYPES = {'linear_feedback': 'geometry_msgs/msg/WrenchStamped', 'queue': 'sensor_msgs/msg/JointState'}
-
-
-# -- raw CDR -----------------------------------------------------------------------------------
-# The hot loop reads and writes the serialized messages itself (subscriptions with raw=True,
-# publish(bytes)): building and parsing Python message objects was most of a tick's Python time.
-# The bytes are exactly what rclpy.serialization.serialize_message produces (XCDR1 little endian;
-# alignment relative to the end of the 4-byte encapsulation header), except that padding bytes
-# are zeros; test_nodes checks every codec against rclpy's (de)serializer.
-_ENCAP = b'\x00\x01\x00\x00'
-_U32 = struct.Struct('<I')
-_STAMP = struct.Struct('<iI')
-
-
-def _cdr_string(text: str, off: int):
-    """(bytes, new offset) of a CDR string at relative offset ``off`` (4-aligned length + NUL)."""
-    pad = (-off) % 4
-    data = text.encode() + b'\0'
-    return b'\0' * pad + _U32.pack(len(data)) + data, off + pad + 4 + len(data)
-
-
-class _Layout:
-    """Builds the constant parts of a message with fixed names and array sizes."""
-
-    def __init__(self):
-        self.parts = []     # bytes constants and ('d', n) double slots
-        self.off = 8        # relative offset after the stamp
-
-    def const(self, data: bytes):
-        self.parts.append(data)
-        self.off += len(data)
-
-    def string(self, text: str):
-        data, self.off = _cdr_string(text, self.off)
-        self.parts.append(data)
-
-    def align(self, n: int):
-        pad = (-self.off) % n
-        if pad:
-            self.const(b'\0' * pad)
-
-    def count(self, n: int):
-        self.align(4)
-        self.const(_U32.pack(n))
-
-    def doubles(self, n: int):
-        self.count(n)
-        if n:
-            self.align(8)
-            self.parts.append(('d', n))
-            self.off += 8 * n
-
-    def build(self):
-        """(format of the whole message after the stamp, constant args) for one struct.pack."""
-        fmt, consts = ['<4siI'], []
-        for p in self.parts:
-            if isinstance(p, bytes):
-                fmt.append(f'{len(p)}s')
-                consts.append(p)
-            else:
-                fmt.append(f'{p[1]}d')
-                consts.append(None)  # slot
-        return ''.join(fmt), consts
-
-
-def _skip_string(buf, off: int) -> int:
-    off += (-off) % 4
-    (n,) = _U32.unpack_from(buf, 4 + off)
-    return off + 4 + n
-
-
-def _read_doubles(buf, off: int):
-    off += (-off) % 4
-    (n,) = _U32.unpack_from(buf, 4 + off)
-    off += 4
-    if not n:
-        return (), off
-    off += (-off) % 8
-    return struct.unpack_from(f'<{n}d', buf, 4 + off), off + 8 * n
-
-
-def parse_joint_state(buf):
-    """(stamp bytes, position, velocity) of a serialized sensor_msgs/JointState (any names)."""
-    if buf[1] != 1:  # not little-endian CDR: take the slow, general path
-        return _parse_slow(buf)
-    off = _skip_string(buf, 8)             # header.frame_id
-    off += (-off) % 4
-    (n,) = _U32.unpack_from(buf, 4 + off)  # name[]
-    off += 4
-    for _ in range(n):
-        off = _skip_string(buf, off)
-    position, off = _read_doubles(buf, off)
-    velocity, off = _read_doubles(buf, off)
-    return buf[4:12], position, velocity
-
-
-def _parse_slow(buf):
-    from rclpy.serialization import deserialize_message
-    from sensor_msgs.msg import JointState
-    m = deserialize_message(bytes(buf), JointState)
-    return _STAMP.pack(m.header.stamp.sec, m.header.stamp.nanosec), tuple(m.position), tuple(m.velocity)
-
-
-def parse_wrench_force_x(buf):
-    """(stamp bytes, force.x) of a serialized geometry_msgs/WrenchStamped."""
-    if buf[1] != 1:
-        from geometry_msgs.msg import WrenchStamped
-        from rclpy.serialization import deserialize_message
-        m = deserialize_message(bytes(buf), WrenchStamped)
-        return _STAMP.pack(m.header.stamp.sec, m.header.stamp.nanosec), m.wrench.force.x
-    off = _skip_string(buf, 8)
-    off += (-off) % 8
-    return buf[4:12], struct.unpack_from('<d', buf, 4 + off)[0]
-
-
-class JointStatePacker:
-    """Serialized ``sensor_msgs/JointState`` with fixed names and array sizes, in one struct.pack."""
-
-    def __init__(self, names, n_position: int, n_velocity: int = 0, frame_id: str = ''):
-        lay = _Layout()
-        lay.string(frame_id)
-        lay.count(len(names))
-        for n in names:
-            lay.string(n)
-        lay.doubles(n_position)
-        lay.doubles(n_velocity)
-        lay.doubles(0)  # effort
-        fmt, consts = lay.build()
-        self._struct = struct.Struct(fmt)
-        slots = [i for i, c in enumerate(consts) if c is None]
-        self._head = tuple(consts[:slots[0]]) if slots else tuple(consts)
-        self._mid = tuple(consts[slots[0] + 1:slots[1]]) if len(slots) > 1 else \
-            (tuple(consts[slots[0] + 1:]) if slots else ())
-        self._tail = tuple(consts[slots[1] + 1:]) if len(slots) > 1 else ()
-        self.n_position, self.n_velocity = int(n_position), int(n_velocity)
-
-    def pack(self, sec: int, nanosec: int, position, velocity=()) -> bytes:
-        if self.n_velocity:
-            return self._struct.pack(_ENCAP, sec, nanosec, *self._head, *position, *self._mid, *velocity,
-                                     *self._tail)
-        return self._struct.pack(_ENCAP, sec, nanosec, *self._head, *position, *self._mid)
-
-
-class WrenchPacker:
-    """Serialized ``geometry_msgs/WrenchStamped`` carrying a force along x."""
-
-    def __init__(self, frame_id: str = ''):
-        lay = _Layout()
-        lay.string(frame_id)
-        lay.align(8)
-        fmt, consts = lay.build()
-        self._struct = struct.Struct(fmt + '6d')
-        self._consts = tuple(consts)
-
-    def pack(self, sec: int, nanosec: int, force_x: float) -> bytes:
-        return self._struct.pack(_ENCAP, sec, nanosec, *self._consts, force_x, 0.0, 0.0, 0.0, 0.0, 0.0)
-
-
-def pack_clock(sec: int, nanosec: int) -> bytes:
-    """Serialized ``rosgraph_msgs/Clock``."""
-    return _ENCAP + _STAMP.pack(sec, nanosec)
 
 
 class StateCodec:
@@ -290,7 +135,7 @@ class JointCommandCodec:
 
     def parse(self, buf):
         """(stamp bytes, action list or None, empty) — an empty position is the mixer's safe command."""
-        stamp, position, _ = parse_joint_state(buf)
+        stamp, position, _, _ = parse_joint_state(buf)
         if not position:
             return stamp, None, True
         if len(position) != self.action_dim:

@@ -26,7 +26,6 @@ and this node produce the same numbers bit for bit.
 """
 from __future__ import annotations
 
-import struct
 import sys
 
 import numpy as np
@@ -36,6 +35,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from improper_mixer import scenarios
+from improper_mixer.cdr import STAMP as _STAMP
 from improper_mixer.plant import noise_stride
 from improper_mixer.streams import PLANT, EpisodeStream
 
@@ -43,8 +43,6 @@ from .node_common import (CLOCK_QOS, PLANT_COMMAND_TYPES, STREAM_QOS, JointState
                           declare_defaults, pack_clock, parameters_dict, run_node)
 
 __all__ = ['SimNode', 'DEFAULT_DT', 'main']
-
-_STAMP = struct.Struct('<iI')
 
 # Sim seconds per tick: the cartpole's tau (gymnasium CartPole-v1), one slot for the queues.
 DEFAULT_DT = {'cartpole': 0.02, 'two_queues': 0.01, 'path_graph': 0.01}

@@ -9,7 +9,8 @@
 * Properties (hypothesis) the existing test_mixer_core properties did not cover: every numeric
   parameter of the fault handling is either accepted as a finite number in range or refused by
   name; command validation looks inside arrays of messages; a redraw after an unusable pick follows
-  softmax renormalised over the available controllers and keeps the selection stream aligned.
+  softmax renormalised over the available controllers and keeps the selection stream aligned;
+  select() takes the stream's uniforms one per call, also past episode_length calls.
 """
 from __future__ import annotations
 
@@ -257,3 +258,34 @@ def test_redraw_keeps_the_selection_stream_aligned():
             assert ma == mb
         a.record(1.0)
         b.record(1.0)
+
+
+def test_select_takes_one_uniform_per_call_from_the_stream():
+    """select() uses the selection stream's uniforms in order, one per call, also past T calls (a
+    realtime mixer retries a tick when no controller is live); a pick is the inverse CDF of its
+    uniform, renormalised under a mask (the player draws them in blocks: same numbers)."""
+    from improper_mixer.policy import cumulative, sample_index
+    from improper_mixer.streams import SELECTION, EpisodeStream
+    learner = make_learner(3, 'score', episodes=1, seed=3, theta0=0.0)
+    plan = learner.ask()
+    T = 7
+    player = EpisodePlayer(3, T, 0.9, seed=5)
+    player.begin(plan)
+    stream = EpisodeStream(5, SELECTION, T)
+    stream.start(plan.noise_key)
+    masks = [None, np.array([True, False, True]), np.array([False, False, False])]
+    for k in range(3 * T):
+        mask = masks[k % 3]
+        m = player.select(mask)
+        u = float(stream.draw(1)[0])
+        assert player.u == u
+        if mask is None:
+            assert m == int(sample_index(cumulative(plan.probabilities), u))
+        elif mask.any():
+            q = plan.probabilities * mask
+            assert m == int(sample_index(cumulative(q / q.sum()), u))
+        else:
+            assert m == -1
+            continue  # the tick is retried: no reward for it
+        if player.t < T - 1:
+            player.record(0.0)

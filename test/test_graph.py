@@ -80,8 +80,9 @@ def graph_run(tmp_path_factory):
         deadline = time.monotonic() + 150
         while proc.poll() is None and time.monotonic() < deadline:
             ex.spin_once(timeout_sec=0.02)
-            if graph is None and len(seen['selected']) > 50:
-                # the graph as the rclpy graph API shows it while the run is going
+            if (graph is None or not _everyone_seen(graph, names)) and len(seen['selected']) > 50:
+                # the graph as the rclpy graph API shows it while the run is going (retaken until
+                # every node's endpoints were discovered: on a loaded machine that can lag)
                 graph = {
                     'topics': dict((t, ty) for t, ty in node.get_topic_names_and_types()),
                     'publishers': {t: sorted((i.node_namespace, i.node_name, i.topic_type)
@@ -109,6 +110,15 @@ def graph_run(tmp_path_factory):
         ex.shutdown()
         node.destroy_node()
         rclpy.shutdown(context=ctx)
+
+
+def _everyone_seen(graph, names):
+    """Every publisher and subscriber the checks below expect is in the snapshot."""
+    pubs, subs = graph['publishers'], graph['subscribers']
+    # an endpoint is discovered before its node's name (which comes over ros_discovery_info)
+    return (all(pubs[t] and all(i[1] != '_NODE_NAME_UNKNOWN_' for i in pubs[t]) for t in pubs)
+            and set(names) | {'mixer'} <= set(subs[f'{NS}/plant/state'])
+            and 'plant' in subs[f'{NS}/plant/command'] and f'{NS}/plant/reset' in graph['services'])
 
 
 def test_run_succeeds_and_every_process_exits_zero(graph_run):
@@ -156,15 +166,16 @@ def _tick_of(stamp):
     return episode // EPISODES, episode, tick
 
 
-def _checked_updates(stamps):
+def _checked_updates(stamps, per_episode: int = T):
     """The updates the probe saw completely, a suffix of the run.
 
-    The probe may miss the mixer's first messages: the mixer starts as soon as *its* inputs are
-    up, which can be before an outside observer (this probe, or the recorder) has matched the new
-    mixer's writers; seen here up to ~2 s. Everything after that must be complete.
+    The probe may miss the first messages of any node: the mixer starts as soon as *its* inputs
+    are up, which can be before an outside observer (this probe, or the recorder) has matched the
+    new nodes' writers; seen here up to ~2 s (more on a loaded machine). Everything after that
+    must be complete.
     """
     counts = np.bincount([_tick_of(s)[0] for s in stamps], minlength=ITERATIONS)
-    full = [k for k in range(ITERATIONS) if counts[k] == EPISODES * T]
+    full = [k for k in range(ITERATIONS) if counts[k] == EPISODES * per_episode]
     assert full == list(range(ITERATIONS - len(full), ITERATIONS)) and len(full) >= MIN_FULL, counts
     return full
 
@@ -172,8 +183,12 @@ def _checked_updates(stamps):
 def test_every_forwarded_command_is_the_selected_controllers(graph_run):
     seen, names = graph_run['seen'], graph_run['names']
     forwarded, selected = seen['forwarded'], seen['selected']
-    full = _checked_updates(forwarded)
-    _checked_updates(selected)
+    # the updates the probe saw completely on every topic it checks
+    full = set(_checked_updates(forwarded)) & set(_checked_updates(selected))
+    full &= set(_checked_updates(seen['states'], per_episode=T + 1))  # a reset state, then T steps
+    for commands in seen['commands'].values():  # controllers answer every state, the final one too
+        full &= set(_checked_updates(commands, per_episode=T + 1))
+    assert len(full) >= MIN_FULL, sorted(full)
     checked = 0
     for stamp, cmds in forwarded.items():
         assert _tick_of(stamp)[2] < T, f'a command for the final state of an episode ({stamp})'
@@ -185,8 +200,10 @@ def test_every_forwarded_command_is_the_selected_controllers(graph_run):
         assert cmds[0] == seen['commands'][name][stamp], f'tick {stamp}: not {name}\'s command'
         checked += 1
     assert checked == len(full) * EPISODES * T
-    # the plant stepped exactly once per tick: one state per reset and one per step, all seen
-    assert len(seen['states']) == ITERATIONS * EPISODES * (T + 1)
+    # the plant stepped exactly once per tick: one state per reset and one per step (every one
+    # of the fully seen updates; the mixer's count covers the whole run)
+    assert len(set(seen['states'])) == len(seen['states'])
+    assert sum(_tick_of(s)[0] in full for s in seen['states']) == len(full) * EPISODES * (T + 1)
     assert graph_run['result']['ticks'] == ITERATIONS * EPISODES * T
 
 

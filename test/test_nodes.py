@@ -50,8 +50,8 @@ def test_joint_state_codec_matches_rclpy(names, pos, vel):
         m = JointState(name=names, position=pos, velocity=vel)
         m.header.frame_id = frame
         m.header.stamp.sec, m.header.stamp.nanosec = 7, 8
-        stamp, p, v = nc.parse_joint_state(serialize_message(m))
-        assert stamp == nc._STAMP.pack(7, 8) and list(p) == pos and list(v) == vel
+        stamp, p, v, e = nc.parse_joint_state(serialize_message(m))
+        assert stamp == nc._STAMP.pack(7, 8) and list(p) == pos and list(v) == vel and e == ()
 
 
 def test_wrench_and_clock_codecs_match_rclpy():
