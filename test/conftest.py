@@ -22,20 +22,28 @@ os.environ.setdefault('MPLBACKEND', 'Agg')
 _DOMAINS = itertools.count(1 + (os.getpid() * 7) % 90)
 
 
+def fresh_domain() -> int:
+    """A ROS_DOMAIN_ID (1..100) no other graph of this test run has used (also for module fixtures)."""
+    return 1 + (next(_DOMAINS) - 1) % 100
+
+
+def installed_executable(name: str) -> str:
+    """Path of an executable that colcon installed (what `ros2 run improper_mixer X` runs)."""
+    path = ROOT / 'install' / 'improper_mixer' / 'lib' / 'improper_mixer' / name
+    if not path.exists():
+        pytest.fail(f'{path} is missing: run scripts/setup.sh (colcon build) first')
+    return str(path)
+
+
 @pytest.fixture
 def ros_domain(monkeypatch):
-    """A fresh ROS_DOMAIN_ID (1..100) for this test, exported to child processes."""
-    domain = 1 + (next(_DOMAINS) - 1) % 100
+    """A fresh ROS_DOMAIN_ID for this test, exported to child processes."""
+    domain = fresh_domain()
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
     return domain
 
 
 @pytest.fixture
 def install_exe():
-    """Path of an executable that colcon installed (what `ros2 run improper_mixer X` runs)."""
-    def _exe(name: str) -> str:
-        path = ROOT / 'install' / 'improper_mixer' / 'lib' / 'improper_mixer' / name
-        if not path.exists():
-            pytest.fail(f'{path} is missing: run scripts/setup.sh (colcon build) first')
-        return str(path)
-    return _exe
+    """:func:`installed_executable` as a fixture."""
+    return installed_executable

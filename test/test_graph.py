@@ -43,11 +43,9 @@ def _stamp(msg):
 @pytest.fixture(scope='module')
 def graph_run(tmp_path_factory):
     """Run the graph once for the module; the probe records what it sees."""
-    from conftest import _DOMAINS, ROOT  # a fresh domain, as the ros_domain fixture gives
-    domain = 1 + (next(_DOMAINS) - 1) % 100
-    exe = ROOT / 'install' / 'improper_mixer' / 'lib' / 'improper_mixer' / 'improper-mixer-run'
-    if not exe.exists():
-        pytest.fail(f'{exe} is missing: run scripts/setup.sh (colcon build) first')
+    from conftest import fresh_domain, installed_executable  # module-scoped: not the fixtures
+    domain = fresh_domain()
+    exe = installed_executable('improper-mixer-run')
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     out = tmp_path_factory.mktemp('graph')
     sc = scenarios.load_scenario(SCENARIO)

@@ -31,13 +31,11 @@ def _read(bag):
 
 @pytest.fixture(scope='module')
 def realtime_run(tmp_path_factory):
-    from conftest import _DOMAINS, ROOT  # a fresh domain, as the ros_domain fixture gives
-    domain = 1 + (next(_DOMAINS) - 1) % 100
-    exe = ROOT / 'install' / 'improper_mixer' / 'lib' / 'improper_mixer' / 'improper-mixer-run'
-    if not exe.exists():
-        pytest.fail(f'{exe} is missing: run scripts/setup.sh (colcon build) first')
+    from conftest import fresh_domain, installed_executable  # module-scoped: not the fixtures
+    domain = fresh_domain()
+    exe = installed_executable('improper-mixer-run')
     out = tmp_path_factory.mktemp('realtime')
-    cmd = [str(exe), 'queues-equal', '--iterations', str(ITERATIONS), '--estimator', 'score',
+    cmd = [exe, 'queues-equal', '--iterations', str(ITERATIONS), '--estimator', 'score',
            '--episodes', str(EPISODES), '--episode-length', str(T),
            '--set', 'plant.mode=realtime', '--set', 'plant.rate=200',
            '--set', 'mixer.mode=realtime', '--set', 'mixer.rate=200',
