@@ -302,7 +302,8 @@ class SoftmaxPG(_PlannedLearner):
         return SoftmaxPG._update_together([self], self._told_results().stacked())[0]
 
     def _same_settings(self) -> tuple:
-        """Learners with equal keys can be planned and updated together (see ask_together)."""
+        """Learners with equal keys can be planned and updated together (see ask_together): the
+        estimator's settings also fix the number of episodes per iteration."""
         return (SoftmaxPG, self.estimator.settings(), self.gamma, self.n_controllers)
 
     @staticmethod
@@ -464,8 +465,6 @@ def tell_together(learners, bounds, returns, selections=None, rewards=None, samp
     eligible = {id(lr) for lr, n in zip(learners, sizes) if lr._ready_to_update(int(n))}
     done = set()
     for i, j in _runs_of_same_settings(learners, lambda lr: id(lr) in eligible):
-        if len(set(sizes[i:j].tolist())) != 1:
-            continue  # (not possible with equal settings; told one by one below)
         rows = slice(int(bounds[i]), int(bounds[j]))
         whole = est.EpisodeResults(returns[rows], *(None if a is None else a[rows]
                                                      for a in (selections, rewards, sampled)))
