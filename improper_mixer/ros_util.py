@@ -1,6 +1,7 @@
 """Small rclpy helpers shared by the project's nodes (the only place executors are chosen)."""
 from __future__ import annotations
 
+import faulthandler
 import os
 import signal
 import sys
@@ -45,8 +46,15 @@ def make_executor(kind: str | None = None, context=None):
 _stop_requested = False
 
 
+# A node that has not exited this long after SIGINT/SIGTERM prints every thread's stack to stderr
+# (its log): improper-mixer-run gives a node 10 s, and a stop that hangs is otherwise silent.
+STOP_HANG_DUMP_S = 8.0
+
+
 def _request_stop(signum, frame):  # noqa: ARG001 - signal handler signature
     global _stop_requested
+    if not _stop_requested:
+        faulthandler.dump_traceback_later(STOP_HANG_DUMP_S, exit=False, file=sys.stderr)
     _stop_requested = True
 
 
@@ -69,6 +77,7 @@ def spin_nodes(nodes, executor=None, until=None) -> None:
     previous = {}
     if threading.current_thread() is threading.main_thread():
         _stop_requested = False
+        faulthandler.cancel_dump_traceback_later()  # a new spin: nothing armed by an earlier stop
         previous = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     # A spin_once loop, never executor.spin(): rclpy 7.1.6's EventsExecutor.spin() busy-waits
     # (a core at 30-100 % while idle) and ignores the context's shutdown; spin_once(timeout) blocks
