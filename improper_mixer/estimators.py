@@ -144,6 +144,12 @@ class GradientEstimator:
     """Base class; see the module docstring for the methods."""
 
     name = 'base'
+    #: plan_many lays out each distinct theta as this many consecutive, identical rows (the
+    #: learner computes their mixture once and repeats it)
+    episodes_per_theta = 1
+    #: gradient_many reads the episodes' selections / rewards / sampled / available, not only
+    #: their returns (a batch that an estimator without them updates from need not carry them)
+    uses_trajectories = True
 
     def plan_many(self, thetas, rngs):  # pragma: no cover - abstract
         raise NotImplementedError
@@ -174,6 +180,7 @@ class ExactGradient(GradientEstimator):
     """
 
     name = 'exact'
+    uses_trajectories = False
 
     def __init__(self, gradient_fn):
         if not callable(gradient_fn):
@@ -210,6 +217,8 @@ class GradEst(GradientEstimator):
         numbers (same noise key), so their difference carries only the effect of the perturbation.
     """
 
+    uses_trajectories = False  # eq. (7) needs only the returns
+
     def __init__(self, runs=10, rollouts=10, alpha=None, rescale=None, two_sided=False,
                  common_random_numbers=False):
         self.runs = _positive_int(runs, 'runs')
@@ -226,6 +235,10 @@ class GradEst(GradientEstimator):
         self.common_random_numbers = bool(common_random_numbers)
         self.name = 'two-sided' if two_sided else 'paper'
         self._state = None  # what plan() drew, for the next gradient() (the K = 1 form)
+
+    @property
+    def episodes_per_theta(self):
+        return self.rollouts  # each perturbed theta is rolled out #rollouts times
 
     def settings(self):
         return (type(self), self.runs, self.rollouts, self.alpha, self.rescale, self.two_sided,
@@ -285,6 +298,10 @@ class ScoreFunction(GradientEstimator):
     def __init__(self, episodes=10, baseline=True):
         self.episodes = _positive_int(episodes, 'episodes')
         self.baseline = bool(baseline) and self.episodes >= 2
+
+    @property
+    def episodes_per_theta(self):
+        return self.episodes  # every episode plays theta itself
 
     def settings(self):
         return (type(self), self.episodes, self.baseline)

@@ -313,9 +313,17 @@ class SoftmaxPG(_PlannedLearner):
         Each learner draws from its own rng, in learner order; the arithmetic runs once on the
         stacked (K, ...) arrays and gives every learner the floats it would get alone.
         """
-        planned, keys, state = learners[0].estimator.plan_many(
-            np.stack([lr.theta for lr in learners]), [lr.rng for lr in learners])
-        probs = softmax(planned)  # every episode of every learner in one call (the same floats per row)
+        estimator = learners[0].estimator
+        planned, keys, state = estimator.plan_many(np.stack([lr.theta for lr in learners]),
+                                                   [lr.rng for lr in learners])
+        # every episode of every learner in one call; softmax works row by row, so computing it
+        # once per distinct theta and repeating the rows gives the same floats at a fraction of
+        # the cost (a softmax over a short last axis is numpy's slow path)
+        r = estimator.episodes_per_theta
+        if r > 1 and planned.shape[1] % r == 0:
+            probs = softmax(planned[:, ::r]).repeat(r, axis=1)
+        else:
+            probs = softmax(planned)
         keys = np.asarray(keys, dtype=np.int64)
         span = int(keys.max()) + 1 if keys.size else 0
         plans = []
@@ -466,8 +474,11 @@ def tell_together(learners, bounds, returns, selections=None, rewards=None, samp
     done = set()
     for i, j in _runs_of_same_settings(learners, lambda lr: id(lr) in eligible):
         rows = slice(int(bounds[i]), int(bounds[j]))
-        whole = est.EpisodeResults(returns[rows], *(None if a is None else a[rows]
-                                                     for a in (selections, rewards, sampled)))
+        if learners[i].estimator.uses_trajectories:
+            whole = est.EpisodeResults(returns[rows], *(None if a is None else a[rows]
+                                                         for a in (selections, rewards, sampled)))
+        else:  # only the returns: no contiguous copies of per-tick records it would not read
+            whole = est.EpisodeResults(returns[rows])
         records[i:j] = SoftmaxPG._update_together(learners[i:j], whole.stacked(j - i))
         done.update(range(i, j))
     for t, lr in enumerate(learners):

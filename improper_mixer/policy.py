@@ -49,8 +49,18 @@ def softmax(theta) -> np.ndarray:
 
 
 def cumulative(probabilities) -> np.ndarray:
-    """Cumulative distribution along the last axis, the table :func:`sample_index` inverts."""
-    return np.cumsum(np.asarray(probabilities, dtype=np.float64), axis=-1)
+    """Cumulative distribution along the last axis, the table :func:`sample_index` inverts.
+
+    A batch (ndim >= 2) is accumulated one column at a time: the same left-to-right sums as
+    ``np.cumsum`` (an add.accumulate), without numpy's slow path for accumulating along a short
+    last axis, which costs more than the rest of a batch's controller draws.
+    """
+    p = np.array(probabilities, dtype=np.float64)  # a copy: accumulated in place
+    if p.ndim < 2:
+        return np.cumsum(p, axis=-1)
+    for k in range(1, p.shape[-1]):
+        np.add(p[..., k - 1], p[..., k], out=p[..., k])
+    return p
 
 
 def sample_index(cdf, u) -> np.ndarray:

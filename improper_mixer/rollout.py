@@ -86,12 +86,13 @@ def rollout(plant: BatchPlant, controllers, probabilities, episode_length: int, 
     d0, d = plant.start_noise_dim, plant.step_noise_dim
 
     states = plant.reset(plant_noise[:, :d0], episodes)
+    step_noise = _tick_major(plant_noise[:, d0:], episode_length, d)
     cdf = cumulative(probabilities)
     # Every controller draw of the episode at once: sample_index compares each uniform with its
     # own episode's table, so drawing all ticks in one call gives the same indices as one call
     # per tick (the mixer node uses them one tick at a time, from the same uniforms).
     draw_uniforms = selection_uniforms[:, ::dwell_ticks]  # a view: the uniforms of the draw ticks
-    drawn = sample_index(np.broadcast_to(cdf[:, None, :], draw_uniforms.shape + (m,)), draw_uniforms)  # (B, draws)
+    drawn = sample_index(cdf[:, None, :], draw_uniforms)  # (B, draws): each row's table broadcast over its draws
     # The loop does only what needs the previous tick: act, select, step. Everything that can be
     # derived afterwards (who was still playing, masked rewards, the discounted return,
     # selections) is computed once from the records and the tick each episode ended at.
@@ -99,50 +100,63 @@ def rollout(plant: BatchPlant, controllers, probabilities, episode_length: int, 
     alive = np.ones(b, dtype=bool)
     ended_at = np.full(b, episode_length - 1)        # last tick played, for those that ended early
     any_ended = False
-    chosen = np.zeros(b, dtype=np.int64)
     groups = None
-    first_mask = None  # m == 2: where the first controller applies (this draw)
+    first_masks = None  # m == 2: where the first controller applies, for every draw
+    if m >= 3:
+        # each draw's controller as a small integer (the stable argsort below is then a radix
+        # sort) and the bounds of each controller's rows, for every draw at once
+        draws = drawn.shape[1]
+        chosen_by_draw = np.ascontiguousarray(drawn.T).astype(np.uint8 if m <= 255 else np.int64)
+        counts = np.bincount((np.arange(draws)[:, None] * m + chosen_by_draw).ravel(), minlength=draws * m)
+        bounds_by_draw = np.zeros((draws, m + 1), dtype=np.int64)
+        np.cumsum(counts.reshape(draws, m), axis=1, out=bounds_by_draw[:, 1:])
+        bounds_by_draw = bounds_by_draw.tolist()
+        row_numbers = np.arange(b)
     for t in range(episode_length):
         if t % dwell_ticks == 0:
-            chosen = drawn[:, t // dwell_ticks]
-            groups = first_mask = None
+            groups = None  # a new draw: regroup the rows (m >= 3)
         if m == 1:
             action = controllers[0].act(states)
         elif m == 2:
             # Both controllers on the whole batch, then each row takes its chosen one's action
             # (a selection: the values are copied unchanged, as stacking and indexing did).
             a0, a1 = controllers[0].act(states), controllers[1].act(states)
-            if np.shape(a0) != np.shape(a1):
-                raise ValueError(f'controllers returned actions of shapes {np.shape(a0)} and {np.shape(a1)}')
-            if first_mask is None or first_mask.shape != np.shape(a0):
-                # in the action's shape: np.where with a broadcast (B, 1) mask costs several
-                # times one with a full mask
-                first_mask = np.repeat(chosen == 0, math.prod(np.shape(a0)[1:])).reshape(np.shape(a0))
-            action = np.where(first_mask, a0, a1)
+            shape = np.shape(a0)
+            if np.shape(a1) != shape:
+                raise ValueError(f'controllers returned actions of shapes {shape} and {np.shape(a1)}')
+            if first_masks is None or first_masks.shape[1:] != shape:
+                # Every draw's mask in one call, each in the action's shape and contiguous:
+                # np.where with a broadcast (B, 1) mask costs several times one with a full
+                # mask, and one repeat for all draws costs less than one per draw.
+                first_masks = np.repeat(np.ascontiguousarray(drawn.T == 0), math.prod(shape[1:]),
+                                        axis=1).reshape((drawn.shape[1],) + shape)
+            action = np.where(first_masks[t // dwell_ticks], a0, a1)
         else:
             # Three or more: each controller acts only on the rows that apply it. A controller's
             # row does not depend on the batch it is computed in (the Controller protocol of
             # plant.py), so these are the same actions as computing every controller on the whole
             # batch and picking, at a fraction of the cost of the expensive ones.
             if groups is None:
-                # rows grouped by controller: one stable (radix, for small integers) sort, cheaper
-                # than M flatnonzero calls; inverse maps the concatenated outputs back to rows
-                order = np.argsort(chosen.astype(np.uint8) if m <= 255 else chosen, kind='stable')
-                bounds = [0] + np.cumsum(np.bincount(chosen, minlength=m)).tolist()
-                groups = [(k, order[bounds[k]:bounds[k + 1]]) for k in range(m) if bounds[k + 1] > bounds[k]]
+                # rows grouped by controller: one stable sort, cheaper than M flatnonzero calls;
+                # inverse maps the concatenated outputs back to rows
+                order = np.argsort(chosen_by_draw[t // dwell_ticks], kind='stable')
+                bounds = bounds_by_draw[t // dwell_ticks]
+                groups = [(k, bounds[k], bounds[k + 1]) for k in range(m) if bounds[k + 1] > bounds[k]]
                 inverse = np.empty(b, dtype=np.intp)
-                inverse[order] = np.arange(b)
+                inverse[order] = row_numbers
             if len(groups) <= 1:
                 action = controllers[groups[0][0] if groups else 0].act(states)
             else:
-                # ndarray.take: the same gathers as fancy indexing at a fraction of the call cost
-                states = np.asarray(states)
-                parts = [controllers[k].act(states.take(rows, axis=0)) for k, rows in groups]
+                # the states gathered once in controller order (ndarray.take: the same gather as
+                # fancy indexing at a fraction of the call cost); each controller acts on its
+                # contiguous slice
+                grouped = np.asarray(states).take(order, axis=0)
+                parts = [controllers[k].act(grouped[lo:hi]) for k, lo, hi in groups]
                 shapes = {np.shape(a)[1:] for a in parts}
                 if len(shapes) != 1:
                     raise ValueError(f'controllers returned actions of different shapes {sorted(shapes)}')
                 action = np.concatenate(parts).take(inverse, axis=0)
-        states, r, term = plant.step(action, plant_noise[:, d0 + t * d:d0 + (t + 1) * d])
+        states, r, term = plant.step(action, step_noise[t])
         rewards[t] = r
         term = np.asarray(term, dtype=bool)
         if term.any():
@@ -166,6 +180,25 @@ def rollout(plant: BatchPlant, controllers, probabilities, episode_length: int, 
     ret = discounted_returns(rewards, gamma)
     # rewards as a (B, T) view of the tick-major record (Fortran-ordered; indexing copies as usual)
     return EpisodeBatch(ret, rewards.T, selections, sampled, lengths, lengths < episode_length)
+
+
+def _tick_major(step_noise, episode_length: int, d: int) -> np.ndarray:
+    """Episode-major step noise (B, T * d) as T per-tick blocks (T, B, d) of the same numbers.
+
+    The streams lay each episode's noise out tick after tick (what a simulator node reads one
+    tick at a time), so a tick's (B, d) slice of the batch is strided: a row every stride
+    doubles. Plants compare those slices against their rates several times per step, and on
+    strided memory that costs about ten times the contiguous case. When one tick's noise is a
+    single 8- or 16-byte item (d = 1 or 2: the queues), the whole batch is reordered by one
+    two-dimensional transposing copy, which numpy does at memory speed; wider ticks would need a
+    three-dimensional copy that costs more than the strided reads it saves, so they stay views.
+    """
+    b = step_noise.shape[0]
+    if d in (1, 2) and step_noise.strides[-1] == 8:
+        item = np.float64 if d == 1 else np.complex128
+        per_tick = np.ascontiguousarray(step_noise.view(item).T)  # (T, B) items: one tick each
+        return per_tick.view(np.float64).reshape(episode_length, b, d)
+    return step_noise.reshape(b, episode_length, d).transpose(1, 0, 2)
 
 
 def discounted_returns(rewards, gamma: float) -> np.ndarray:
@@ -231,10 +264,18 @@ class OfflineRunner:
                 rows = slice(int(bounds[t]), int(bounds[t + 1]))
                 if rows.start == rows.stop:
                     continue
-                ids = self.episodes_done[t] + np.arange(rows.stop - rows.start)
-                self.episodes_done[t] += rows.stop - rows.start
+                n = rows.stop - rows.start
+                first = int(self.episodes_done[t])
+                ids = first + np.arange(n)
+                self.episodes_done[t] += n
                 keys = trial_plans.noise_keys
-                self.plant_streams[t].blocks(keys if self.common_random_numbers else ids, out=pnoise[rows])
+                plant_stream = self.plant_streams[t]
+                if self.common_random_numbers:
+                    plant_stream.blocks(keys, out=pnoise[rows])
+                elif plant_stream.next_block == first:  # block k for the trial's k-th episode, in order
+                    plant_stream.next_blocks(n, out=pnoise[rows])
+                else:  # a runner resumed at a later episode count jumps there
+                    plant_stream.blocks(ids, out=pnoise[rows])
                 self.selection_streams[t].blocks(keys, out=unif[rows])
                 probs[rows] = trial_plans.probabilities
                 eps[rows] = ids

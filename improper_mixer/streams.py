@@ -47,6 +47,20 @@ class BlockStream:
         self._gen = np.random.Generator(self._bitgen)
         self.next_block = 0
 
+    def next_blocks(self, n: int, out: np.ndarray | None = None) -> np.ndarray:
+        """The next ``n`` unread blocks in order, shape (n, stride): ``blocks`` of the next n indices.
+
+        One draw straight into ``out`` (C-contiguous, that shape), without the index checks.
+        """
+        if out is None:
+            out = np.empty((int(n), self.stride))
+        elif out.shape != (n, self.stride) or not out.flags.c_contiguous:
+            raise ValueError(f'out must be C-contiguous of shape {(n, self.stride)}, got {out.shape}')
+        if self.stride:
+            self._gen.random(out=out)
+        self.next_block += int(n)
+        return out
+
     def blocks(self, episodes, out: np.ndarray | None = None) -> np.ndarray:
         """Blocks for the given episode indices, shape (len(episodes), stride).
 
@@ -65,10 +79,7 @@ class BlockStream:
         lo, hi = int(episodes[0]), int(episodes[-1])
         if lo == self.next_block and hi - lo + 1 == episodes.size and (
                 episodes.size < 3 or np.array_equal(episodes, np.arange(lo, hi + 1))):
-            # the next blocks in order (the runner's common case): straight into out
-            self._gen.random(out=out)
-            self.next_block = hi + 1
-            return out
+            return self.next_blocks(episodes.size, out)  # the next blocks in order: the common case
         lo, hi = int(episodes.min()), int(episodes.max())
         if lo < self.next_block:
             raise ValueError(f'block {lo} was already consumed (next is {self.next_block})')

@@ -153,20 +153,34 @@ class _SetController:
         self._member_index = np.full((width, len(self.sets)), self.n_links, dtype=np.intp)
         for k, members in enumerate(self.sets):
             self._member_index[:len(members), k] = [j - 1 for j in members]
+        # With at most two links per set (N <= 4: the paper's network), a 0/1 matrix product is
+        # exact in any summation order: x * 1 and x * 0 are exact, adding zeros is exact, and the
+        # one addition of two members rounds the same way whichever comes first. So the product
+        # gives the member-by-member sums bit for bit, in one numpy call instead of several.
+        self._pairs = width <= 2
+        self._m_t = np.ascontiguousarray(self._m.T)  # (N, S)
 
-    def _weights(self, x):
+    def _weights(self, x, exact_product=None):
         """W[k, b] = sum_{j in set k} x[b, j] (sets-major), added member by member in set order.
 
         The same additions for every row whatever the batch, so a controller node acting on one
         state computes the same sums as a batched rollout. Sets-major, because gathering whole
         rows (``take`` along axis 0) is far cheaper in numpy than gathering columns.
+        ``exact_product`` is :meth:`_exact_product` of x when the caller knows it.
         """
+        if self._exact_product(x) if exact_product is None else exact_product:
+            return self._m @ x.T
         padded = np.zeros((self.n_links + 1, len(x)))
         padded[:self.n_links] = x.T
         w = padded.take(self._member_index[0], axis=0)
         for index in self._member_index[1:]:
             w = w + padded.take(index, axis=0)
         return w
+
+    def _exact_product(self, x) -> bool:
+        """The matrix product gives the member sums exactly: sets of <= 2 links, finite x
+        (inf * 0 would put NaN into sets without the infinite link)."""
+        return self._pairs and bool(np.isfinite(x).all())
 
     def _serve(self, best_set):
         """Service vectors (B, N) of the chosen set indices (ties already went to the first set)."""
@@ -181,7 +195,9 @@ class MaxWeight(_SetController):
 
     def act(self, states) -> np.ndarray:
         s = _states(states, self.n_links)
-        # argmax along the last axis of a contiguous array: numpy's fast case
+        if self._exact_product(s):
+            # row-major weights (B, S): argmax along the contiguous last axis, numpy's fast case
+            return self._serve(np.argmax(s @ self._m_t, axis=1))
         return self._serve(np.argmax(self._weights(s).T.copy(), axis=1))
 
 
@@ -193,7 +209,8 @@ class MaxEgressRate(_SetController):
 
     def act(self, states) -> np.ndarray:
         s = _states(states, self.n_links)
-        egress = self._weights((s > 0).astype(np.float64))
+        # egress counts are sums of 0/1 entries: exact in any order, with or without the product
+        egress = self._weights((s > 0).astype(np.float64), exact_product=self._pairs)
         weight = self._weights(s)
         best = egress == egress.max(axis=0)
         return self._serve(np.argmax(np.where(best, weight, -np.inf).T.copy(), axis=1))

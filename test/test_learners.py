@@ -436,3 +436,16 @@ def test_learners_planned_and_updated_together_match_one_by_one():
             assert records[t].gradient.tobytes() == ref.gradient.tobytes()
             assert records[t].mean_return == ref.mean_return and records[t].episodes == ref.episodes
     assert [lr.theta.tobytes() for lr in together] == [lr.theta.tobytes() for lr in alone]
+
+
+@pytest.mark.parametrize('estimator', ['paper', 'two-sided', 'score'])
+@pytest.mark.parametrize('m', [2, 5, 9])
+def test_every_planned_episode_plays_the_softmax_of_its_own_theta(estimator, m):
+    # the plan computes each distinct theta's mixture once and repeats it over its episodes;
+    # every row must still be exactly softmax of that row's theta, for one learner or a batch
+    learners = [make_learner(m, estimator, gamma=0.9, seed=2, trial=t, runs=4, rollouts=3, episodes=6,
+                             theta0=np.linspace(-1.0, 2.0, m)) for t in range(3)]
+    for plan in ask_together(learners) + [make_learner(m, estimator, seed=5, runs=4, rollouts=3).ask_batch()]:
+        assert len(plan) > 1
+        for row in plan:
+            assert row.probabilities.tobytes() == softmax(row.theta).tobytes()

@@ -5,6 +5,8 @@ from itertools import product
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra import numpy as hnp
 
 from improper_mixer.plant import BatchPlant, Controller
 from sim_nodes.path_graph import (PAPER_SETS, TABLE2_HORIZON, FixedSet, MaxEgressRate, MaxWeight, PathGraph,
@@ -74,6 +76,48 @@ def test_max_weight_and_max_egress_against_brute_force():
     np.testing.assert_array_equal(MaxWeight().act(q), [[0, 1, 0, 0]])
     np.testing.assert_array_equal(MaxEgressRate().act(q), [[1, 0, 1, 0]])
     np.testing.assert_array_equal(MaxWeight().act(np.zeros((1, 4))), [[0, 0, 0, 0]])
+
+
+@pytest.mark.parametrize('links', [4, 5, 6])
+def test_max_weight_and_max_egress_on_real_valued_backlogs_against_brute_force(links):
+    # real-valued weights (rounding matters) and, for N >= 5, sets of three links: the
+    # member-by-member sums in set order, which any implementation must reproduce exactly
+    rng = np.random.default_rng(links)
+    s = rng.random((400, links)) * 10.0 ** rng.uniform(-3, 3, (400, 1))
+    s[rng.random(s.shape) < 0.3] = 0.0
+    sets = independent_sets(links)
+    mw, mer = MaxWeight(links).act(s), MaxEgressRate(links).act(s)
+    weights = MaxWeight(links)._weights(s)  # (S, B)
+    for i in range(len(s)):
+        w = [0.0] * len(sets)
+        for k, members in enumerate(sets):
+            for j in members:
+                w[k] += s[i, j - 1]
+        assert weights[:, i].tolist() == w
+        e = [sum(s[i, j - 1] > 0 for j in st_) for st_ in sets]
+        k_mw = int(np.argmax(w))
+        k_mer = max((k for k in range(len(sets)) if e[k] == max(e)), key=lambda k: (w[k], -k))
+        assert tuple(np.nonzero(mw[i])[0] + 1) == sets[k_mw]
+        assert tuple(np.nonzero(mer[i])[0] + 1) == sets[k_mer]
+
+
+BACKLOGS = hnp.arrays(np.float64, st.tuples(st.integers(1, 30), st.just(4)), elements=st.one_of(
+    st.integers(0, 20).map(float), st.floats(-1e6, 1e6),
+    st.sampled_from([0.0, -0.0, np.inf, -np.inf, np.nan])))
+
+
+@pytest.mark.filterwarnings('ignore:invalid value:RuntimeWarning')  # inf - inf in some sums
+@settings(max_examples=300, deadline=None)
+@given(BACKLOGS)
+def test_set_weights_by_matrix_product_equal_the_member_sums(states):
+    # N = 4 takes the 0/1 matrix product (exact for sets of <= 2 links); it must choose what the
+    # member-by-member sums choose, also for non-finite input (which falls back to the sums)
+    for cls in (MaxWeight, MaxEgressRate):
+        product_path, sums = cls(), cls()
+        sums._pairs = False
+        assert np.array_equal(product_path.act(states), sums.act(states))
+        assert np.array_equal(product_path.act(states),
+                              np.concatenate([product_path.act(row[None]) for row in states]))
 
 
 def test_batch_independence():

@@ -132,6 +132,19 @@ def test_sample_index_stays_in_range_and_on_the_support(weights, u):
     assert np.all(p[out] > 0)
 
 
+@settings(max_examples=200, deadline=None)
+@given(hnp.arrays(np.float64, st.tuples(st.integers(1, 50), st.integers(1, 12)), elements=st.floats(0, 1)))
+def test_cumulative_of_a_batch_is_cumsum_bit_for_bit(p):
+    # a batch is accumulated column by column, the mixer's single row by np.cumsum: every row
+    # must get the same table either way (and the input is left alone)
+    before = p.copy()
+    for batch in (p, np.stack([p] * 3, axis=1)):  # (B, M) and (B, 3, M)
+        assert cumulative(batch).tobytes() == np.cumsum(batch, axis=-1).tobytes()
+    table = cumulative(p)
+    assert all(cumulative(row).tobytes() == table[i].tobytes() for i, row in enumerate(p))
+    assert p.tobytes() == before.tobytes()
+
+
 def test_sample_index_batch_equals_single_rows():
     rng = np.random.default_rng(7)
     probs = softmax(rng.normal(0, 2, (500, 4)))

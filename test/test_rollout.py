@@ -53,6 +53,21 @@ def test_dwell_holds_the_controller(dwell):
         assert np.any(fresh != b.selections[:, 1])
 
 
+@pytest.mark.parametrize('d0,d', [(0, 0), (4, 0), (0, 1), (3, 1), (0, 2), (1, 2), (0, 3), (2, 4)])
+def test_tick_major_noise_is_the_same_numbers_per_tick(d0, d):
+    # rollout hands the plant tick t's noise from a reordered copy (d = 1, 2) or a view: both
+    # must be exactly the block's columns of that tick
+    from improper_mixer.rollout import _tick_major
+    T, b = 7, 33
+    noise = np.random.default_rng(d0 + 10 * d).random((b, d0 + T * d))
+    per_tick = _tick_major(noise[:, d0:], T, d)
+    assert per_tick.shape == (T, b, d)
+    for t in range(T):
+        assert per_tick[t].tobytes() == np.ascontiguousarray(noise[:, d0 + t * d:d0 + (t + 1) * d]).tobytes()
+        if d in (1, 2):
+            assert per_tick[t].flags.c_contiguous
+
+
 def test_returns_are_discounted_sums_of_recorded_rewards():
     mdp, K = random_mdp(1, 5, 3, 2, gamma=0.95)
     T, n = 40, 200

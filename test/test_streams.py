@@ -54,6 +54,19 @@ def test_successive_calls_equal_one_call():
     np.testing.assert_array_equal(whole[[0, 1, 2, 3, 5, 4, 6, 7, 8, 9]], pieces)
 
 
+def test_next_blocks_are_the_next_indices_in_order():
+    a, b = BlockStream(6, PLANT, 5), BlockStream(6, PLANT, 5)
+    out = np.full((3, 5), np.nan)
+    assert a.next_blocks(3, out=out) is out
+    np.testing.assert_array_equal(out, b.blocks([0, 1, 2]))
+    a.blocks([7])  # a jump, then the next blocks continue after it
+    np.testing.assert_array_equal(a.next_blocks(2), b.blocks([8, 9]))
+    assert a.next_block == b.next_block == 10
+    with pytest.raises(ValueError, match='C-contiguous'):
+        a.next_blocks(2, out=np.empty((5, 2)).T)
+    assert a.next_block == 10  # a refused call draws nothing
+
+
 def test_consumed_blocks_raise():
     bs = BlockStream(0, PLANT, 4)
     bs.blocks([0, 3])
