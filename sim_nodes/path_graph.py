@@ -84,7 +84,12 @@ def set_matrix(n_links: int = 4) -> np.ndarray:
 def is_independent(service) -> np.ndarray:
     """Rows (B, N) of 0/1 (or bool) service vectors that serve no two adjacent links."""
     d = np.asarray(service) > 0.5
-    return ~np.any(d[:, 1:] & d[:, :-1], axis=1)
+    # link pair by link pair: an ``any`` along a short last axis is numpy's slow path, and it
+    # cost as much as the rest of a plant step
+    clash = np.zeros(d.shape[0], dtype=bool)
+    for j in range(1, d.shape[1]):
+        clash |= d[:, j] & d[:, j - 1]
+    return ~clash
 
 
 class PathGraph:

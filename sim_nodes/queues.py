@@ -160,7 +160,7 @@ class TwoQueues:
     def step(self, actions, noise):
         """Serve D (B, 2), then add Bernoulli arrivals from ``noise`` (B, 2); reward -(Q_1 + Q_2)."""
         b = len(self._q)
-        d = _service(actions, b, 2, lambda d: d.sum(axis=1) <= 1)
+        d = _service(actions, b, 2, lambda d: ~(d[:, 0] & d[:, 1]))  # one server: at most one queue
         noise = np.asarray(noise, dtype=np.float64)
         if noise.shape != (b, 2):
             raise ValueError(f'step noise must have shape ({b}, 2), got {noise.shape}')

@@ -30,6 +30,10 @@ def test_independent_sets_general_n(n):
     brute = {tuple(j + 1 for j in range(n) if bits[j]) for bits in product([0, 1], repeat=n)
              if not any(bits[j] and bits[j + 1] for j in range(n - 1))}
     assert set(sets) == brute
+    # is_independent tells exactly these service vectors apart from the others
+    vectors = np.array(list(product([0.0, 1.0], repeat=n)))
+    members = {tuple(j + 1 for j in range(n) if v[j]) for v in vectors[is_independent(vectors)]}
+    assert members == brute
 
 
 def test_protocols_and_names():
