@@ -8,6 +8,8 @@ same process and run:
   realistic batch (the paper's GradEst: 20 trials x #runs 10 x #rollouts 10 = 2000 episodes of
   lt = 30 ticks per iteration), learner planning and updates included;
 * ``rollout_only``: the same, counting only the time inside :func:`improper_mixer.rollout.rollout`;
+* ``time_shares``: how the iterations' time splits between ``rollout()``, drawing the streams'
+  noise blocks and the learners' planning and updates (the rest is the runner's own bookkeeping);
 
 (every figure is the best repetition over interleaved rounds: the machine may be shared)
 * ``bare``: ``plant.step`` on the same batch size with fresh uniform noise from one numpy
@@ -39,6 +41,7 @@ import numpy as np  # noqa: E402
 
 from improper_mixer import rollout as rollout_mod  # noqa: E402
 from improper_mixer.experiments import Experiment  # noqa: E402
+from improper_mixer.streams import BlockStream  # noqa: E402
 
 
 def _timeit(fn, seconds, min_reps=3):
@@ -60,30 +63,56 @@ def _timeit(fn, seconds, min_reps=3):
 
 
 def bench_rollout(exp: Experiment, trials: int, seconds: float):
-    """(iterate rate, rollout-only rate, batch): best single iterations, learners included or not."""
+    """(iterate rate, rollout-only rate, batch, shares): best single iterations, learners included
+    or not, and the fraction of the iterations' time spent in rollout(), in drawing the streams'
+    noise blocks and in the learners' planning and updates (ask_together / tell_together)."""
     learners = [exp.learner(t) for t in range(trials)]
     runner = exp.runner(trials)
-    orig = rollout_mod.rollout
+    spent = {'rollout': 0.0, 'streams': 0.0, 'learners': 0.0, 'iterate': 0.0}
     inner = []
+    patched = []
+    inside = set()  # parts being timed: blocks() calls next_blocks(), counted once
 
-    def timed(*a, **k):
-        t0 = time.perf_counter()
-        out = orig(*a, **k)
-        inner.append(out.steps / (time.perf_counter() - t0))
-        return out
+    def patch(owner, name, part, rate=False):
+        orig = getattr(owner, name)
+
+        def timed(*a, **k):
+            if part in inside:
+                return orig(*a, **k)
+            inside.add(part)
+            t0 = time.perf_counter()
+            try:
+                out = orig(*a, **k)
+            finally:
+                inside.discard(part)
+            dt = time.perf_counter() - t0
+            spent[part] += dt
+            if rate:
+                inner.append(out.steps / dt)
+            return out
+        patched.append((owner, name, orig))
+        setattr(owner, name, timed)
 
     def one():
         before = runner.env_steps
+        t0 = time.perf_counter()
         runner.iterate(learners)
+        spent['iterate'] += time.perf_counter() - t0
         return runner.env_steps - before
 
-    rollout_mod.rollout = timed
+    patch(rollout_mod, 'rollout', 'rollout', rate=True)
+    patch(rollout_mod, 'ask_together', 'learners')
+    patch(rollout_mod, 'tell_together', 'learners')
+    patch(BlockStream, 'blocks', 'streams')
+    patch(BlockStream, 'next_blocks', 'streams')
     try:
         full = _timeit(one, seconds)
     finally:
-        rollout_mod.rollout = orig
+        for owner, name, orig in reversed(patched):
+            setattr(owner, name, orig)
     batch = sum(lr.episodes_per_update for lr in learners)
-    return full, max(inner), batch
+    shares = {part: spent[part] / spent['iterate'] for part in ('rollout', 'streams', 'learners')}
+    return full, max(inner), batch, shares
 
 
 def bench_bare(exp: Experiment, batch: int, seconds: float, with_controllers: bool):
@@ -151,15 +180,19 @@ def main(argv=None):
             print(f'{name}: skipped ({exc})')
             continue
         full = only = bare = bare_c = gym_rate = 0.0
+        shares = None
         for _ in range(args.rounds):  # interleaved, best of each: robust to other processes' bursts
-            fr, on, batch = bench_rollout(exp, args.trials, args.seconds / args.rounds)
+            fr, on, batch, sh = bench_rollout(exp, args.trials, args.seconds / args.rounds)
+            if fr > full:
+                shares = sh  # the time split of the round with the best iteration
             full, only = max(full, fr), max(only, on)
             bare = max(bare, bench_bare(exp, batch, args.seconds / args.rounds, with_controllers=False))
             bare_c = max(bare_c, bench_bare(exp, batch, args.seconds / args.rounds, with_controllers=True))
             if exp.spec.kind == 'cartpole':
                 gym_rate = max(gym_rate, bench_gym(args.seconds / args.rounds))
         f = {'batch': batch, 'episode_length': exp.episode_length, 'controllers': len(exp.controllers),
-             'rollout': full, 'rollout_only': only, 'bare': bare, 'bare_controllers': bare_c}
+             'rollout': full, 'rollout_only': only, 'bare': bare, 'bare_controllers': bare_c,
+             'time_shares': shares}
         r = {'rollout_over_bare': full / bare, 'rollout_only_over_bare': only / bare,
              'rollout_over_bare_controllers': full / bare_c}
         if exp.spec.kind == 'cartpole':
@@ -172,6 +205,8 @@ def main(argv=None):
         print(f'  inside rollout() only                     {only:12,.0f} steps/s')
         print(f'  bare plant.step + fresh noise             {bare:12,.0f} steps/s')
         print(f'  bare + all controllers + selection        {bare_c:12,.0f} steps/s')
+        print('  time of an iteration: ' + ', '.join(f'{k} {v:.0%}' for k, v in shares.items())
+              + f', other {1 - sum(shares.values()):.0%}')
         if 'gym_loop' in f:
             print(f"  gymnasium CartPole-v1 Python loop          {f['gym_loop']:12,.0f} steps/s")
         print('  ratios: ' + ', '.join(f'{k} {v:.2f}x' for k, v in r.items()))

@@ -214,8 +214,8 @@ class MaxEgressRate(_SetController):
 
     def act(self, states) -> np.ndarray:
         s = _states(states, self.n_links)
-        # egress counts are sums of 0/1 entries: exact in any order, with or without the product
-        egress = self._weights((s > 0).astype(np.float64), exact_product=self._pairs)
+        # egress counts are sums of 0/1 entries: exact in any order, so the product serves any N
+        egress = self._weights((s > 0).astype(np.float64), exact_product=True)
         weight = self._weights(s)
         best = egress == egress.max(axis=0)
         return self._serve(np.argmax(np.where(best, weight, -np.inf).T.copy(), axis=1))
