@@ -131,7 +131,9 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
         g['plant'].signal(signal.SIGSTOP)              # pause the loop while we restart the victim
         t_pause = time.monotonic()
         pauses.append(t_pause)
-        probe.wait_for(lambda: level(probe, victim, t_pause) == ERROR, 5, f'/diagnostics: {victim} ERROR', g)
+        # /diagnostics comes at 1 Hz; the probe handles its messages in arrival order, so a backlog
+        # of the fast loop's traffic can delay it (once, in a full suite run, it was not seen within 5 s)
+        probe.wait_for(lambda: level(probe, victim, t_pause) == ERROR, 15, f'/diagnostics: {victim} ERROR', g)
         masked = probe.diag(f'mixer: {victim}')
         assert 'masked' in masked[1] and int(masked[2]['missed_ticks']) >= 1, masked
 
