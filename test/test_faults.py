@@ -100,7 +100,9 @@ def check_forwarded_commands(ticks: Ticks, allow_safe: bool = False):
 
 
 # -- 1. a controller dies and comes back ----------------------------------------------------------
-ITER_KILLED = 30  # enough ticks for the plant to discover the restarted controller after SIGCONT
+# updates: ~5 s of loop after SIGCONT for the plant (stopped while the restarted controller joined
+# the graph) to discover the controller; 30 (~2 s) once ended before the restarted one was selected
+ITER_KILLED = 80
 
 
 def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_domain, tmp_path):
@@ -108,7 +110,7 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
     names = g.sc.controller_names                      # always_q1, always_q2, lqf
     victim = 'lqf'
     probe = Probe(ros_domain, g.ns, names)
-    pauses = []
+    pauses = []  # [SIGSTOP time, SIGCONT time] of the plant's pauses
     try:
         g.start_all(skip=('mixer',))
         mixer = g.start_observed(probe, **mixer_params(tmp_path, names, iterations=ITER_KILLED))
@@ -130,7 +132,7 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
         probe.wait_for(redrawn, 20, f'the mixer to redraw a tick that selected the dead {victim}', g)
         g['plant'].signal(signal.SIGSTOP)              # pause the loop while we restart the victim
         t_pause = time.monotonic()
-        pauses.append(t_pause)
+        pauses.append([t_pause, None])
         # /diagnostics comes at 1 Hz; the probe handles its messages in arrival order, so a backlog
         # of the fast loop's traffic can delay it (once, in a full suite run, it was not seen within 5 s)
         probe.wait_for(lambda: level(probe, victim, t_pause) == ERROR, 15, f'/diagnostics: {victim} ERROR', g)
@@ -142,6 +144,7 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
         probe.wait_for(lambda: probe.publisher_gids(f'{victim}/command') - old_gids, 30,
                        f'the restarted {victim} on the graph', g)
         g['plant'].signal(signal.SIGCONT)
+        pauses[-1][1] = time.monotonic()
         back = {}
 
         def forwarded_again():
@@ -158,9 +161,10 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
         probe.wait_for(forwarded_again, 30, f'the restarted {victim} to be selected and forwarded', g)
         g['plant'].signal(signal.SIGSTOP)
         t_pause2 = time.monotonic()
-        pauses.append(t_pause2)
-        probe.wait_for(lambda: level(probe, victim, t_pause2) == OK, 5, f'/diagnostics: {victim} OK again', g)
+        pauses.append([t_pause2, None])
+        probe.wait_for(lambda: level(probe, victim, t_pause2) == OK, 15, f'/diagnostics: {victim} OK again', g)
         g['plant'].signal(signal.SIGCONT)
+        pauses[-1][1] = time.monotonic()
 
         rc = mixer.wait(60)
         assert rc == 0, g.logs()
@@ -189,10 +193,12 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
     redraws = {s: v for s, v in ticks.selections.items() if len(v) > 1}
     assert any(v[0] == victim and v[-1] != victim for v in redraws.values()), redraws
     # any other redraw is an artefact of the test's pauses: SIGSTOP can catch the plant between its
-    # deliveries of a state, so that a live controller gets that state only after SIGCONT (too late)
+    # deliveries of a state, so that a live controller gets that state only after SIGCONT (too
+    # late): such a redraw falls within a second of a pause, which lasts until its SIGCONT
     for s, v in redraws.items():
         if v[0] != victim:
-            assert any(abs(ticks.selection_t[s] - p) < 1.0 for p in pauses), (s, v, ticks.selection_t[s], pauses)
+            assert any(stop - 1.0 < ticks.selection_t[s] < cont + 1.0 for stop, cont in pauses), \
+                (s, v, ticks.selection_t[s], pauses)
     # the plant never saw a command that did not answer its current state, except the repeats the
     # mixer sent while the plant was paused
     stats = plant_stats(g['plant'])
