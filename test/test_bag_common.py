@@ -189,9 +189,13 @@ class Graph:
         self.executor.add_node(node)
         return node
 
-    def close(self):
+    def stop_spinning(self):
+        """Stop the background executor (the nodes stay): what the callbacks record stops changing."""
         self._stop = True
         self._thread.join(5)
+
+    def close(self):
+        self.stop_spinning()
         for node in self.nodes:
             self.executor.remove_node(node)
             node.destroy_node()
