@@ -138,6 +138,16 @@ class MixerNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('mixer', **kwargs)
+        try:
+            self._configure()
+        except BaseException:
+            # A node that cannot run releases its DDS entities here, in order, rather than in the
+            # interpreter's teardown (see ros_util.fail).
+            self.destroy_node()
+            raise
+
+    def _configure(self):
+        """Read and check the parameters, then create the publishers, subscriptions and timers."""
         self.cfg = MixerConfig.from_params(self._declare_parameters())
         cfg = self.cfg
         self.names = cfg.controllers

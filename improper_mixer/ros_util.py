@@ -118,9 +118,23 @@ def set_stamp(stamp, ns: int) -> None:
     stamp.sec, stamp.nanosec = divmod(int(ns), 1_000_000_000)
 
 
+# How long a process that failed to configure may take to let go of DDS before it is ended anyway,
+# printing every thread's stack. CI once saw a mixer print its error line and still be alive 60 s
+# later: Fast DDS teardown in the interpreter's exit, in whatever order the garbage arrives, is known
+# to deadlock now and then (eProsima/Fast-DDS#235, #6193).
+FAIL_EXIT_DEADLINE_S = 15.0
+
+
 def fail(node_name: str, message: str, code: int = 2):
-    """Print a configuration error the way a user sees it, and exit non-zero."""
+    """Print a configuration error the way a user sees it, and exit with ``code``.
+
+    Such a process has nothing to keep, so it releases ROS in a fixed order (its nodes were
+    destroyed by their constructors, then the context and with it the participant) before the
+    interpreter exits, and a watchdog bounds that release.
+    """
     print(f'[{node_name}] error: {message}', file=sys.stderr, flush=True)
-    if rclpy.ok():
-        rclpy.try_shutdown()
+    faulthandler.dump_traceback_later(FAIL_EXIT_DEADLINE_S, exit=True, file=sys.stderr)
+    context = rclpy.get_default_context()
+    context.try_shutdown()
+    context.destroy()
     sys.exit(code)
