@@ -23,6 +23,7 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <!-- optional: python3-numba compiles the offline rollouts' tick loops (numpy runs them otherwise) -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -8,6 +8,9 @@ same process and run:
   realistic batch (the paper's GradEst: 20 trials x #runs 10 x #rollouts 10 = 2000 episodes of
   lt = 30 ticks per iteration), learner planning and updates included;
 * ``rollout_only``: the same, counting only the time inside :func:`improper_mixer.rollout.rollout`;
+* ``rollout_numpy`` / ``rollout_only_numpy``: both again with the compiled tick loops switched off
+  (:func:`improper_mixer.compiled.disabled`), for plants that have one (queues, path graph): what
+  the numpy loop alone achieves, and what the compiled loop adds;
 * ``time_shares``: how the iterations' time splits between ``rollout()``, drawing the streams'
   noise blocks and the learners' planning and updates (the rest is the runner's own bookkeeping);
 
@@ -20,7 +23,8 @@ same process and run:
 * ``gym_loop`` (cartpole only): a Python loop over a single ``gymnasium.make('CartPole-v1')``
   environment driven by K_opt (u = -K x, push right iff u > 0), resetting when it terminates.
 
-Ratios printed: rollout / bare (target >= 0.5) and rollout / gym_loop (target >= 20).
+Ratios printed: rollout / bare (target >= 0.5) and rollout / gym_loop (target >= 20), and
+rollout / rollout_numpy (the compiled loop's speed-up).
 ``--json`` prints one JSON object with every figure and ratio as the last line.
 
 Usage: python bench/offline_throughput.py [--plants cartpole-symmetric,queues-equal] [--seconds S] [--json]
@@ -39,6 +43,7 @@ if str(ROOT) not in sys.path:
 
 import numpy as np  # noqa: E402
 
+from improper_mixer import compiled  # noqa: E402
 from improper_mixer import rollout as rollout_mod  # noqa: E402
 from improper_mixer.experiments import Experiment  # noqa: E402
 from improper_mixer.streams import BlockStream  # noqa: E402
@@ -179,30 +184,42 @@ def main(argv=None):
             out['skipped'][name] = f'plant model not available: {exc}'
             print(f'{name}: skipped ({exc})')
             continue
-        full = only = bare = bare_c = gym_rate = 0.0
+        full = only = full_np = only_np = bare = bare_c = gym_rate = 0.0
         shares = None
+        offer = getattr(exp.plant, 'compiled_ticks', None)  # the plant's compiled loop, if any
+        has_compiled = offer is not None and offer(exp.controllers) is not None
         for _ in range(args.rounds):  # interleaved, best of each: robust to other processes' bursts
             fr, on, batch, sh = bench_rollout(exp, args.trials, args.seconds / args.rounds)
             if fr > full:
                 shares = sh  # the time split of the round with the best iteration
             full, only = max(full, fr), max(only, on)
+            if has_compiled:
+                with compiled.disabled():
+                    fr, on, _, _ = bench_rollout(exp, args.trials, args.seconds / args.rounds)
+                full_np, only_np = max(full_np, fr), max(only_np, on)
             bare = max(bare, bench_bare(exp, batch, args.seconds / args.rounds, with_controllers=False))
             bare_c = max(bare_c, bench_bare(exp, batch, args.seconds / args.rounds, with_controllers=True))
             if exp.spec.kind == 'cartpole':
                 gym_rate = max(gym_rate, bench_gym(args.seconds / args.rounds))
         f = {'batch': batch, 'episode_length': exp.episode_length, 'controllers': len(exp.controllers),
-             'rollout': full, 'rollout_only': only, 'bare': bare, 'bare_controllers': bare_c,
-             'time_shares': shares}
+             'compiled_loop': has_compiled, 'rollout': full, 'rollout_only': only, 'bare': bare,
+             'bare_controllers': bare_c, 'time_shares': shares}
         r = {'rollout_over_bare': full / bare, 'rollout_only_over_bare': only / bare,
              'rollout_over_bare_controllers': full / bare_c}
+        if has_compiled:
+            f.update(rollout_numpy=full_np, rollout_only_numpy=only_np)
+            r.update(rollout_numpy_over_bare=full_np / bare, rollout_over_rollout_numpy=full / full_np)
         if exp.spec.kind == 'cartpole':
             f['gym_loop'] = gym_rate
             r['rollout_over_gym_loop'] = full / gym_rate
         out['figures'][name] = f
         out['ratios'][name] = r
-        print(f'{name}: batch {batch} x lt {exp.episode_length}, {len(exp.controllers)} controllers')
+        print(f'{name}: batch {batch} x lt {exp.episode_length}, {len(exp.controllers)} controllers, '
+              + ('compiled tick loop' if has_compiled else 'numpy tick loop'))
         print(f'  OfflineRunner.iterate (learners included) {full:12,.0f} steps/s')
         print(f'  inside rollout() only                     {only:12,.0f} steps/s')
+        if has_compiled:
+            print(f'  the same with the numpy tick loop         {full_np:12,.0f} / {only_np:,.0f} steps/s')
         print(f'  bare plant.step + fresh noise             {bare:12,.0f} steps/s')
         print(f'  bare + all controllers + selection        {bare_c:12,.0f} steps/s')
         print('  time of an iteration: ' + ', '.join(f'{k} {v:.0%}' for k, v in shares.items())

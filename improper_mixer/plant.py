@@ -55,6 +55,10 @@ class BatchPlant(Protocol):
         ``rewards`` is the reward of the transition just taken.
         """
 
+    # Optional: ``compiled_ticks(controllers)`` -> a compiled loop over all ticks of a rollout, or
+    # None. Offered by plants that never terminate, for the controller classes they know
+    # (sim_nodes.queues, sim_nodes.path_graph); see improper_mixer.compiled for the contract.
+
 
 @runtime_checkable
 class Controller(Protocol):

@@ -5,7 +5,9 @@ mixture (inverse CDF of a uniform from the selection stream), applies that contr
 steps the plant and accumulates the discounted return. :class:`OfflineRunner` drives one or more
 learners (one per trial) through iterations, laying every trial's episodes side by side in one
 batch. The random numbers come from :mod:`improper_mixer.streams` blocks so that a lockstep ROS
-graph, which replays the same blocks one tick at a time, reproduces these runs exactly.
+graph, which replays the same blocks one tick at a time, reproduces these runs exactly. Where
+numba is installed, the controller draws, the returns and (for the queueing plants) the tick loop
+itself run compiled, with the same results bit for bit (:mod:`improper_mixer.compiled`).
 """
 from __future__ import annotations
 
@@ -14,12 +16,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import compiled
 from .learners import ask_together, tell_together
 from .plant import BatchPlant, check_controllers, noise_stride
 from .policy import cumulative, sample_index
 from .streams import PLANT, SELECTION, BlockStream
 
-__all__ = ['EpisodeBatch', 'rollout', 'OfflineRunner', 'accumulate_return', 'discounted_returns']
+__all__ = ['EpisodeBatch', 'rollout', 'OfflineRunner', 'accumulate_return', 'discounted_returns',
+           'draw_controllers']
 
 
 def accumulate_return(ret, discount, reward, gamma):
@@ -86,17 +90,84 @@ def rollout(plant: BatchPlant, controllers, probabilities, episode_length: int, 
     d0, d = plant.start_noise_dim, plant.step_noise_dim
 
     states = plant.reset(plant_noise[:, :d0], episodes)
-    step_noise = _tick_major(plant_noise[:, d0:], episode_length, d)
     cdf = cumulative(probabilities)
     # Every controller draw of the episode at once: sample_index compares each uniform with its
     # own episode's table, so drawing all ticks in one call gives the same indices as one call
     # per tick (the mixer node uses them one tick at a time, from the same uniforms).
     draw_uniforms = selection_uniforms[:, ::dwell_ticks]  # a view: the uniforms of the draw ticks
-    drawn = sample_index(cdf[:, None, :], draw_uniforms)  # (B, draws): each row's table broadcast over its draws
+    drawn = draw_controllers(cdf, draw_uniforms)  # (B, draws)
     # The loop does only what needs the previous tick: act, select, step. Everything that can be
     # derived afterwards (who was still playing, masked rewards, the discounted return,
     # selections) is computed once from the records and the tick each episode ended at.
     rewards = np.zeros((episode_length, b))          # tick-major: contiguous row writes
+    # A plant with a compiled loop for these controllers plays all T ticks in one call, with the
+    # same operations per row as act and step (improper_mixer.compiled); otherwise numpy does.
+    compiled_ticks = getattr(plant, 'compiled_ticks', None)
+    ticks = compiled_ticks(controllers) if compiled_ticks is not None else None
+    if ticks is not None:
+        # each episode's noise as it lies in the stream, (B, T, d): a compiled loop reads it in place
+        ticks(plant_noise[:, d0:].reshape(b, episode_length, d), np.ascontiguousarray(drawn, dtype=np.int64),
+              dwell_ticks, rewards)
+        ended_at, any_ended = np.full(b, episode_length - 1), False  # such plants never terminate
+    else:
+        step_noise = _tick_major(plant_noise[:, d0:], episode_length, d)
+        ended_at, any_ended = _numpy_ticks(plant, controllers, states, step_noise, drawn, dwell_ticks, rewards)
+    lengths = ended_at + 1
+    draw_tick = np.arange(episode_length) % dwell_ticks == 0
+    selections = drawn if dwell_ticks == 1 else np.repeat(drawn, dwell_ticks, axis=1)[:, :episode_length]
+    if any_ended:
+        # playing[t, i]: episode i had not ended before tick t (its tick-t reward and draw count)
+        playing = np.arange(episode_length)[:, None] < lengths
+        np.copyto(rewards, 0.0, where=~playing)          # whatever the plant returned after the end
+        selections = np.where(playing.T, selections, -1)
+        sampled = playing.T & draw_tick
+    else:
+        sampled = np.broadcast_to(draw_tick, (b, episode_length)).copy()
+    ret = discounted_returns(rewards, gamma)
+    # rewards as a (B, T) view of the tick-major record (Fortran-ordered; indexing copies as usual)
+    return EpisodeBatch(ret, rewards.T, selections, sampled, lengths, lengths < episode_length)
+
+
+def draw_controllers(cdf, uniforms) -> np.ndarray:
+    """Controller indices (B, K) int64 for uniforms (B, K), each row against its own table cdf (B, M).
+
+    :func:`improper_mixer.policy.sample_index` of ``cdf[:, None, :]`` and ``uniforms``. With numba
+    a compiled loop applies the same rule, uniform by uniform (count the entries of cdf[:-1] that
+    are <= u; a u >= cdf[-1], possible only by rounding, goes to the last index of positive
+    probability), instead of M broadcast comparisons over the whole batch.
+    """
+    if compiled.available():
+        return compiled.njit(_draw_controllers_loop)(np.ascontiguousarray(cdf, dtype=np.float64),
+                                                     np.asarray(uniforms, dtype=np.float64))
+    return sample_index(cdf[:, None, :], uniforms)
+
+
+def _draw_controllers_loop(cdf, uniforms):
+    """The compiled body of :func:`draw_controllers`."""
+    b, m = cdf.shape
+    out = np.empty(uniforms.shape, dtype=np.int64)
+    for i in range(b):
+        last = m - 1  # the last index whose cdf step is positive (m - 1 if there is none)
+        while last > 0 and not cdf[i, last] - cdf[i, last - 1] > 0:
+            last -= 1
+        if last == 0 and not cdf[i, 0] > 0:
+            last = m - 1
+        for k in range(uniforms.shape[1]):
+            u = uniforms[i, k]
+            index = 0
+            for j in range(m - 1):
+                index += u >= cdf[i, j]
+            if u >= cdf[i, m - 1]:
+                index = min(index, last)
+            out[i, k] = index
+    return out
+
+
+def _numpy_ticks(plant, controllers, states, step_noise, drawn, dwell_ticks: int, rewards):
+    """The tick loop of :func:`rollout` in numpy: fills ``rewards`` (T, B) and returns
+    ``(ended_at, any_ended)``, the last tick each episode played and whether any ended early."""
+    episode_length, b = rewards.shape
+    m = len(controllers)
     alive = np.ones(b, dtype=bool)
     ended_at = np.full(b, episode_length - 1)        # last tick played, for those that ended early
     any_ended = False
@@ -166,20 +237,7 @@ def rollout(plant: BatchPlant, controllers, probabilities, episode_length: int, 
             alive &= ~term
             if not alive.any():
                 break
-    lengths = ended_at + 1
-    draw_tick = np.arange(episode_length) % dwell_ticks == 0
-    selections = drawn if dwell_ticks == 1 else np.repeat(drawn, dwell_ticks, axis=1)[:, :episode_length]
-    if any_ended:
-        # playing[t, i]: episode i had not ended before tick t (its tick-t reward and draw count)
-        playing = np.arange(episode_length)[:, None] < lengths
-        np.copyto(rewards, 0.0, where=~playing)          # whatever the plant returned after the end
-        selections = np.where(playing.T, selections, -1)
-        sampled = playing.T & draw_tick
-    else:
-        sampled = np.broadcast_to(draw_tick, (b, episode_length)).copy()
-    ret = discounted_returns(rewards, gamma)
-    # rewards as a (B, T) view of the tick-major record (Fortran-ordered; indexing copies as usual)
-    return EpisodeBatch(ret, rewards.T, selections, sampled, lengths, lengths < episode_length)
+    return ended_at, any_ended
 
 
 def _tick_major(step_noise, episode_length: int, d: int) -> np.ndarray:
@@ -204,12 +262,29 @@ def _tick_major(step_noise, episode_length: int, d: int) -> np.ndarray:
 def discounted_returns(rewards, gamma: float) -> np.ndarray:
     """sum_t gamma^t r_t of tick-major rewards (T, B), tick by tick with :func:`accumulate_return`.
 
-    The same calls, in the same order, as the mixer node's per-tick loop: the same floats.
+    The same calls, in the same order, as the mixer node's per-tick loop: the same floats. With
+    numba (:mod:`improper_mixer.compiled`) a (T, B) batch is summed by a compiled loop doing the
+    same two operations per tick and episode; 2 T numpy calls cost more than the arithmetic.
     """
+    rewards = np.asarray(rewards, dtype=np.float64)
+    if rewards.ndim == 2 and compiled.available():
+        return compiled.njit(_discounted_returns_loop)(rewards, float(gamma))
     ret = np.zeros(rewards.shape[1:])
     discount = 1.0
     for row in rewards:
         ret, discount = accumulate_return(ret, discount, row, gamma)
+    return ret
+
+
+def _discounted_returns_loop(rewards, gamma):
+    """:func:`accumulate_return` over the rows of (T, B) rewards, compiled: ret + discount * r,
+    then discount * gamma (no fused multiply-add: numba does not contract them)."""
+    ret = np.zeros(rewards.shape[1])
+    discount = 1.0
+    for t in range(rewards.shape[0]):
+        for i in range(rewards.shape[1]):
+            ret[i] = ret[i] + discount * rewards[t, i]
+        discount = discount * gamma
     return ret
 
 

@@ -37,6 +37,8 @@ from itertools import combinations
 
 import numpy as np
 
+from improper_mixer import compiled
+
 from .queues import DEFAULT_BUFFER, _check_buffer, _check_name, _check_rates, _service, _states
 
 __all__ = ['PathGraph', 'MaxWeight', 'MaxEgressRate', 'FixedSet', 'independent_sets', 'set_matrix',
@@ -136,6 +138,84 @@ class PathGraph:
         reward = -_row_sum(self._q)
         self._q = np.minimum(self.buffer, np.maximum(self._q - d, 0.0) + (noise < self.arrival_rates))
         return self._q.copy(), reward, np.zeros(b, dtype=bool)
+
+    def compiled_ticks(self, controllers):
+        """The compiled loop of :mod:`improper_mixer.compiled` for :class:`MaxWeight`,
+        :class:`MaxEgressRate` and :class:`FixedSet` controllers of this network, or None (another
+        controller, another number of links, or no numba)."""
+        sets = independent_sets(self.n_links)
+        kinds, fixed = [], []
+        for c in controllers:
+            if getattr(c, 'n_links', None) != self.n_links:
+                return None
+            if type(c) is MaxWeight:
+                kinds.append(0)
+            elif type(c) is MaxEgressRate:
+                kinds.append(1)
+            elif type(c) is FixedSet:
+                kinds.append(2)
+            else:
+                return None
+            fixed.append(sets.index(c.links) if type(c) is FixedSet else -1)
+        if not compiled.available():
+            return None
+        loop = compiled.njit(_path_graph_ticks)
+        kinds, fixed = np.array(kinds, dtype=np.int64), np.array(fixed, dtype=np.int64)
+        # members[k] = the 0-based links of set k in order, padded with n_links (a zero column)
+        members = np.full((len(sets), max(len(m) for m in sets)), self.n_links, dtype=np.int64)
+        for k, m in enumerate(sets):
+            members[k, :len(m)] = [j - 1 for j in m]
+        service = set_matrix(self.n_links)
+
+        def ticks(step_noise, drawn, dwell_ticks, rewards):
+            self._q = loop(self._q, self.arrival_rates, float(self.buffer), kinds, fixed, members, service,
+                           step_noise, drawn, int(dwell_ticks), rewards)
+            return None  # never terminates
+
+        return ticks
+
+
+def _path_graph_ticks(q, rates, buffer, kinds, fixed, members, service, step_noise, drawn, dwell_ticks, rewards):
+    """T ticks of :meth:`PathGraph.step` under the drawn controllers (kinds: 0 Max Weight, 1 Max
+    Egress Rate, 2 the fixed set ``fixed[k]``). The backlogs are whole numbers, so every set weight
+    is exact in any order, as in the controllers' sums; ties go to the first set as numpy's argmax
+    does. Returns the final backlogs."""
+    n = q.shape[1]
+    q = np.concatenate((q, np.zeros((q.shape[0], 1))), axis=1)  # a zero column for the padding
+    for t in range(rewards.shape[0]):
+        draw = t // dwell_ticks
+        for i in range(rewards.shape[1]):
+            k = drawn[i, draw]
+            kind = kinds[k]
+            if kind == 2:
+                best = fixed[k]
+            elif kind == 0:  # MaxWeight.act: the first set of largest weight
+                best, best_weight = 0, -np.inf
+                for s in range(members.shape[0]):
+                    weight = 0.0
+                    for w in range(members.shape[1]):
+                        weight += q[i, members[s, w]]  # n: the zero column (padding)
+                    if weight > best_weight:
+                        best, best_weight = s, weight
+            else:  # MaxEgressRate.act: most non-empty queues, then largest weight, then first
+                best, best_weight, best_egress = 0, -np.inf, -1
+                for s in range(members.shape[0]):
+                    weight = 0.0
+                    egress = 0
+                    for w in range(members.shape[1]):
+                        backlog = q[i, members[s, w]]
+                        weight += backlog
+                        egress += backlog > 0
+                    if egress > best_egress or (egress == best_egress and weight > best_weight):
+                        best, best_egress, best_weight = s, egress, weight
+            total = 0.0
+            for j in range(n):  # _row_sum: left to right
+                total = total + q[i, j]
+            rewards[t, i] = -total
+            for j in range(n):
+                arrival = np.float64(step_noise[i, t, j] < rates[j])
+                q[i, j] = min(buffer, max(q[i, j] - service[best, j], 0.0) + arrival)
+    return q[:, :n].copy()
 
 
 def _row_sum(x):

@@ -40,6 +40,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import stats
 
+from improper_mixer import compiled
+
 __all__ = ['TwoQueues', 'AlwaysServe', 'LongestQueueFirst', 'paper_nonstationary_schedule',
            'always_serve_value', 'appendix_always_serve_value', 'appendix_always_serve_bound',
            'PAPER_NONSTATIONARY_RATES', 'DEFAULT_BUFFER']
@@ -128,7 +130,7 @@ class TwoQueues:
         """Arrival rates (n, 2) in force for the given global episode indices."""
         e = np.asarray(episodes, dtype=np.int64).reshape(-1)
         phase = np.searchsorted(self.schedule_episodes, e, side='right')
-        return self.schedule_rates[phase]
+        return self.schedule_rates.take(phase, axis=0)  # take: fancy indexing's rows, a tenth of its cost
 
     @property
     def rates(self) -> np.ndarray:
@@ -168,6 +170,50 @@ class TwoQueues:
         arrivals = noise < self._rates
         self._q = np.minimum(self.buffer, np.maximum(self._q - d, 0.0) + arrivals)
         return self._q.copy(), reward, np.zeros(b, dtype=bool)
+
+    def compiled_ticks(self, controllers):
+        """The compiled loop of :mod:`improper_mixer.compiled` for :class:`AlwaysServe` and
+        :class:`LongestQueueFirst` controllers, or None (another controller, or no numba)."""
+        kinds = []
+        for c in controllers:
+            if type(c) is AlwaysServe and c.n_queues == 2:
+                kinds.append(c.queue - 1)  # 0: serve queue 1, 1: serve queue 2
+            elif type(c) is LongestQueueFirst:
+                kinds.append(2)
+            else:
+                return None
+        if not compiled.available():
+            return None
+        loop = compiled.njit(_two_queue_ticks)
+        kinds = np.array(kinds, dtype=np.int64)
+
+        def ticks(step_noise, drawn, dwell_ticks, rewards):
+            self._q = loop(self._q, self._rates, float(self.buffer), kinds, step_noise, drawn, int(dwell_ticks),
+                           rewards)
+            return None  # never terminates
+
+        return ticks
+
+
+def _two_queue_ticks(q, rates, buffer, kinds, step_noise, drawn, dwell_ticks, rewards):
+    """T ticks of :meth:`TwoQueues.step` under the drawn controllers (kinds: 0 / 1 always serve
+    queue 1 / 2, 2 LQF), with the same operations per row as ``act`` and ``step``; returns the
+    final backlogs. Written without branches on the random draws (selections, arrivals): a
+    mispredicted branch per draw cost more than the arithmetic."""
+    q = q.copy()
+    for t in range(rewards.shape[0]):
+        draw = t // dwell_ticks
+        for i in range(rewards.shape[1]):
+            q1 = q[i, 0]
+            q2 = q[i, 1]
+            kind = kinds[drawn[i, draw]]
+            lqf_first = (q1 >= q2) & (q1 > 0)  # LongestQueueFirst.act
+            d1 = np.float64((kind == 0) | ((kind == 2) & lqf_first))
+            d2 = np.float64((kind == 1) | ((kind == 2) & ~lqf_first & (q2 > 0)))
+            rewards[t, i] = -(q1 + q2)
+            q[i, 0] = min(buffer, max(q1 - d1, 0.0) + np.float64(step_noise[i, t, 0] < rates[i, 0]))
+            q[i, 1] = min(buffer, max(q2 - d2, 0.0) + np.float64(step_noise[i, t, 1] < rates[i, 1]))
+    return q
 
 
 def _check_name(name):
