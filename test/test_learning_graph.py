@@ -24,12 +24,14 @@ def _run(tmp_path, install_exe, scenario, *args, timeout=240):
 
 
 def test_queues_lqf_learns_longest_queue_first(ros_domain, install_exe, tmp_path):
-    r = _run(tmp_path, install_exe, 'queues-lqf', '--estimator', 'score', '--learning-rate', '0.03',
-             '--episodes', '10', '--iterations', '170', '--seed', '0')
+    # Twice the README demo's step size in half its updates (25,500 ticks, half the suite's longest
+    # test). Offline, trial 0 of this seed ends at LQF 0.962; over 8 trials 0.967 (std 0.021).
+    r = _run(tmp_path, install_exe, 'queues-lqf', '--estimator', 'score', '--learning-rate', '0.06',
+             '--episodes', '10', '--iterations', '85', '--seed', '0')
     p = dict(zip(r['controllers'], r['final_probabilities']))
     print('queues-lqf through the graph:', p, 'ticks', r['ticks'], file=sys.stderr)
     assert p['lqf'] > 0.9
-    assert r['ticks'] == 170 * 10 * 30
+    assert r['ticks'] == 85 * 10 * 30
 
 
 def test_queues_equal_stays_at_the_even_mixture(ros_domain, install_exe, tmp_path):
