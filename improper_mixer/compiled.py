@@ -7,9 +7,9 @@ the time: the two-queue and path-graph rollouts ran at 0.37x and 0.32x a bare ``
 loop. A loop over ticks and episodes compiled to machine code does the same arithmetic without
 that overhead.
 
-What is compiled is only the loop "act, step, record the reward": the controller draws (inverse
-CDF of the selection uniforms), termination bookkeeping and discounted returns stay in
-:func:`rollout`, shared with the numpy path. A plant opts in with a method
+A plant's compiled loop covers only "act, step, record the reward": the controller draws (inverse
+CDF of the selection uniforms), termination bookkeeping and discounted returns are done by
+:func:`rollout` for both paths (see the last paragraph for those). A plant opts in with a method
 ``compiled_ticks(controllers)`` (see :class:`improper_mixer.plant.BatchPlant`; only plants that
 never terminate) that returns a callable ``ticks(step_noise, drawn, dwell_ticks, rewards)``:
 ``step_noise`` (B, T, d) is each episode's noise as it lies in the stream, ``drawn`` (B, draws)
@@ -20,7 +20,7 @@ and :func:`rollout` then runs the numpy loop. The compiled loop performs the sam
 operations as ``act`` and ``step`` on each row (test/test_compiled.py checks the rollouts bit for
 bit against the numpy loop), so results do not depend on which path ran.
 
-Two steps of every rollout are compiled for any plant: the controller draws
+Two steps of every rollout are compiled for any plant, by the same rule: the controller draws
 (:func:`improper_mixer.rollout.draw_controllers`, the rule of
 :func:`improper_mixer.policy.sample_index`) and the discounted returns
 (:func:`improper_mixer.rollout.discounted_returns`, the sums of ``accumulate_return``).

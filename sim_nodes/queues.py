@@ -130,7 +130,7 @@ class TwoQueues:
         """Arrival rates (n, 2) in force for the given global episode indices."""
         e = np.asarray(episodes, dtype=np.int64).reshape(-1)
         phase = np.searchsorted(self.schedule_episodes, e, side='right')
-        return self.schedule_rates.take(phase, axis=0)  # take: fancy indexing's rows, a tenth of its cost
+        return self.schedule_rates.take(phase, axis=0)  # take: fancy indexing's rows at under a tenth of its cost
 
     @property
     def rates(self) -> np.ndarray:
@@ -198,8 +198,8 @@ class TwoQueues:
 def _two_queue_ticks(q, rates, buffer, kinds, step_noise, drawn, dwell_ticks, rewards):
     """T ticks of :meth:`TwoQueues.step` under the drawn controllers (kinds: 0 / 1 always serve
     queue 1 / 2, 2 LQF), with the same operations per row as ``act`` and ``step``; returns the
-    final backlogs. Written without branches on the random draws (selections, arrivals): a
-    mispredicted branch per draw cost more than the arithmetic."""
+    final backlogs. Written without branches on the random draws (selections, arrivals), which a
+    processor cannot predict."""
     q = q.copy()
     for t in range(rewards.shape[0]):
         draw = t // dwell_ticks
