@@ -91,9 +91,10 @@ def rollout(plant: BatchPlant, controllers, probabilities, episode_length: int, 
 
     states = plant.reset(plant_noise[:, :d0], episodes)
     cdf = cumulative(probabilities)
-    # Every controller draw of the episode at once: sample_index compares each uniform with its
-    # own episode's table, so drawing all ticks in one call gives the same indices as one call
-    # per tick (the mixer node uses them one tick at a time, from the same uniforms).
+    # Every controller draw of the episode at once: each uniform is compared with its own
+    # episode's table (sample_index's rule), so drawing all ticks in one call gives the same
+    # indices as one call per tick (the mixer node uses them one tick at a time, from the same
+    # uniforms).
     draw_uniforms = selection_uniforms[:, ::dwell_ticks]  # a view: the uniforms of the draw ticks
     drawn = draw_controllers(cdf, draw_uniforms)  # (B, draws)
     # The loop does only what needs the previous tick: act, select, step. Everything that can be

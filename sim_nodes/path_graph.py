@@ -170,7 +170,6 @@ class PathGraph:
         def ticks(step_noise, drawn, dwell_ticks, rewards):
             self._q = loop(self._q, self.arrival_rates, float(self.buffer), kinds, fixed, members, service,
                            step_noise, drawn, int(dwell_ticks), rewards)
-            return None  # never terminates
 
         return ticks
 

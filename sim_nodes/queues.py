@@ -190,7 +190,6 @@ class TwoQueues:
         def ticks(step_noise, drawn, dwell_ticks, rewards):
             self._q = loop(self._q, self._rates, float(self.buffer), kinds, step_noise, drawn, int(dwell_ticks),
                            rewards)
-            return None  # never terminates
 
         return ticks
 
