@@ -34,10 +34,13 @@ import numpy as np
 
 from .policy import softmax
 
-__all__ = ['GradientEstimator', 'ExactGradient', 'GradEst', 'ScoreFunction', 'ESTIMATORS',
+__all__ = ['GradientEstimator', 'ExactGradient', 'GradEst', 'ScoreFunction', 'ESTIMATORS', 'ROLLOUT_ESTIMATORS',
            'EpisodeResults', 'unit_sphere']
 
+# The names of the ``estimator`` setting, in one place. ``exact`` needs a gradient oracle (finite
+# MDPs only); every other one learns from rollouts, so a mixer on a plant can run it.
 ESTIMATORS = ('exact', 'paper', 'two-sided', 'score')
+ROLLOUT_ESTIMATORS = tuple(e for e in ESTIMATORS if e != 'exact')
 
 
 @dataclass(frozen=True)

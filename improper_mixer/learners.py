@@ -26,7 +26,7 @@ from . import estimators as est
 from .policy import softmax, validate_probabilities, validate_theta
 from .streams import LEARNER, seed_sequence
 
-__all__ = ['RolloutPlan', 'PlanBatch', 'SoftmaxPG', 'ask_together', 'tell_together', 'ProjectionFreePG', 'theorem_5_1_step_size', 'make_learner']
+__all__ = ['RolloutPlan', 'PlanBatch', 'SoftmaxPG', 'LearnerSettings', 'ask_together', 'tell_together', 'ProjectionFreePG', 'theorem_5_1_step_size', 'make_learner']
 
 
 def theorem_5_1_step_size(gamma: float) -> float:
@@ -517,3 +517,55 @@ def make_learner(n_controllers: int, estimator: str = 'score', *, gamma: float =
         raise ValueError(f"estimator must be one of {list(est.ESTIMATORS)}, got {estimator!r}")
     return SoftmaxPG(n_controllers, e, learning_rate=learning_rate, gamma=gamma, theta0=theta0,
                      seed=seed, trial=trial)
+
+
+@dataclass(frozen=True)
+class LearnerSettings:
+    """What a learner is built from: the one place its settings and their defaults are written.
+
+    The mixer node's parameters, the scenario files and the experiment CLI all end here (see
+    :mod:`improper_mixer.config` for the mapping from ROS parameters, where ``0`` stands for
+    "not set"). ``None`` means the documented default of the method.
+
+    Attributes
+    ----------
+    estimator : str
+        One of :data:`improper_mixer.estimators.ESTIMATORS`.
+    learning_rate : float or None
+        Step size eta; None: Theorem 5.1's (1-gamma)^2/(7 gamma^2+4 gamma+5). The paper's
+        experiments use 1e-4.
+    gamma : float
+        Discount factor in (0, 1).
+    seed : int
+        Seed of the learner's stream (and of the run's other streams).
+    runs, rollouts : int
+        GradEst's #runs perturbations and #rollouts episodes each (Algorithm 4).
+    alpha : float or None
+        GradEst's perturbation radius; None: the paper's 1/sqrt(#runs).
+    rescale : float or None
+        g <- rescale * g/||g|| (the cartpole appendix uses 10); None: off.
+    episodes : int
+        Episodes per update of the score estimator.
+    theta0 : float
+        Initial weight of every controller (the paper: 1).
+    """
+
+    estimator: str = 'paper'
+    learning_rate: float | None = 1e-4
+    gamma: float = 0.9
+    seed: int = 0
+    runs: int = 10
+    rollouts: int = 10
+    alpha: float | None = None
+    rescale: float | None = None
+    episodes: int = 10
+    theta0: float = 1.0
+
+    def build(self, n_controllers: int, trial: int = 0, gradient_fn=None,
+              common_random_numbers: bool = True) -> SoftmaxPG:
+        """The learner these settings describe, for ``n_controllers`` base controllers."""
+        return make_learner(n_controllers, self.estimator, gamma=self.gamma, learning_rate=self.learning_rate,
+                            seed=self.seed, trial=trial, runs=self.runs, rollouts=self.rollouts,
+                            alpha=self.alpha, rescale=self.rescale, episodes=self.episodes,
+                            theta0=self.theta0, common_random_numbers=common_random_numbers,
+                            gradient_fn=gradient_fn)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import yaml
 
-from .learners import make_learner
+from .config import MIXER_DEFAULTS, learner_settings
 
 __all__ = ['SCENARIOS', 'CONFIG_DIR', 'Scenario', 'load_scenario', 'build_plant', 'build_controller',
            'CONTROLLER_EXECUTABLES', 'MIXER_DEFAULTS', 'learner_from_params']
@@ -28,38 +28,6 @@ SCENARIOS = ('cartpole-symmetric', 'cartpole-asymmetric', 'queues-equal', 'queue
 # Which installed executable runs a controller of each kind.
 CONTROLLER_EXECUTABLES = {'linear_feedback': 'linear_feedback_controller', 'queue': 'queue_controller'}
 PLANT_EXECUTABLES = {'cartpole': 'cartpole_sim', 'two_queues': 'queue_sim', 'path_graph': 'queue_sim'}
-
-# Every mixer parameter with its default (the mixer node declares exactly these).
-MIXER_DEFAULTS = {
-    'controllers': [],
-    'command_type': 'geometry_msgs/msg/WrenchStamped',
-    'output_topic': 'plant/command',
-    'state_topic': 'plant/state',
-    'state_type': 'sensor_msgs/msg/JointState',
-    'reward_topic': 'plant/reward',
-    'reset_service': 'plant/reset',
-    'mode': 'lockstep',
-    'rate': 50.0,
-    'estimator': 'paper',
-    'learning_rate': 1e-4,
-    'runs': 10,
-    'rollouts': 10,
-    'alpha': 0.0,          # 0: the paper's 1/sqrt(#runs)
-    'rescale': 0.0,        # 0: off; the cartpole appendix uses 10
-    'episodes': 10,        # episodes per update of the score estimator
-    'gamma': 0.9,
-    'episode_length': 30,
-    'dwell_ticks': 1,
-    'seed': 0,
-    'iterations': 0,       # stop after this many updates (0: run until shut down)
-    'theta0': 1.0,
-    'result_path': '',
-    'checkpoint_path': '',
-    'resume': False,
-    'reset_timeout': 5.0,
-    'reset_retries': 3,
-}
-
 
 @dataclass
 class Scenario:
@@ -194,10 +162,4 @@ def build_controller(name: str, params: dict):
 
 def learner_from_params(n_controllers: int, mixer: dict, trial: int = 0):
     """The learner a mixer with these parameters runs (shared by the node and offline runs)."""
-    return make_learner(
-        n_controllers, mixer['estimator'], gamma=float(mixer['gamma']),
-        learning_rate=float(mixer['learning_rate']),
-        seed=int(mixer['seed']), trial=trial, runs=int(mixer['runs']), rollouts=int(mixer['rollouts']),
-        alpha=float(mixer['alpha']) if float(mixer['alpha']) > 0 else None,
-        rescale=float(mixer['rescale']) if float(mixer['rescale']) > 0 else None,
-        episodes=int(mixer['episodes']), theta0=float(mixer['theta0']))
+    return learner_settings(mixer).build(n_controllers, trial=trial)

@@ -1,0 +1,228 @@
+"""The mixer's settings: every parameter, its default and its meaning, written once (no ROS here).
+
+:data:`MIXER_PARAMETERS` is the table the mixer node declares (with each row's description),
+scenario files are merged over and the orchestrator coerces overrides by. :class:`MixerConfig` is
+the checked, typed form: :meth:`MixerConfig.from_params` turns a flat parameter dict (ROS names,
+ROS types) into it, raising one ``ValueError`` per bad parameter that names it and the allowed
+values. ROS parameters cannot be unset, so a few of them use ``0`` (or ``''``) for "not set";
+:meth:`MixerConfig.from_params` is the one place that turns those into ``None``.
+
+The learner's part is a :class:`~improper_mixer.learners.LearnerSettings` (defaults there); the
+estimator names are :data:`improper_mixer.estimators.ESTIMATORS`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from .estimators import ROLLOUT_ESTIMATORS
+from .learners import LearnerSettings
+
+__all__ = ['ParameterSpec', 'MIXER_PARAMETERS', 'MIXER_DEFAULTS', 'MODES', 'INPUT_DEFAULTS', 'InputConfig',
+           'MixerConfig', 'learner_settings']
+
+MODES = ('lockstep', 'realtime')
+_LEARNER = LearnerSettings()
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One mixer parameter as ROS sees it: name, default (ROS type), what it means."""
+
+    name: str
+    default: object
+    description: str
+
+
+def _p(name, default, description):
+    return ParameterSpec(name, default, description)
+
+
+MIXER_PARAMETERS = (
+    _p('controllers', [], 'names of the base controllers, in order (required)'),
+    _p('command_type', 'geometry_msgs/msg/WrenchStamped', 'message type of every input and of output_topic'),
+    _p('output_topic', 'plant/command', "where the selected controller's command goes"),
+    _p('state_topic', 'plant/state', "the plant's state (stamped: matches commands to ticks in lockstep)"),
+    _p('state_type', 'sensor_msgs/msg/JointState', 'message type of state_topic'),
+    _p('reward_topic', 'plant/reward', 'per-tick reward, JointState name=[reward, terminated]'),
+    _p('reset_service', 'plant/reset', "std_srvs/Trigger reset of the plant; '' = none (episodes are windows)"),
+    _p('mode', 'lockstep', f'one of {", ".join(MODES)}'),
+    _p('rate', 50.0, 'realtime mode: mixer ticks per second'),
+    _p('estimator', _LEARNER.estimator, f'gradient estimator: one of {", ".join(ROLLOUT_ESTIMATORS)}'),
+    _p('learning_rate', _LEARNER.learning_rate, 'step size eta (> 0)'),
+    _p('runs', _LEARNER.runs, 'GradEst #runs (Algorithm 4)'),
+    _p('rollouts', _LEARNER.rollouts, 'GradEst #rollouts per run (Algorithm 4)'),
+    _p('alpha', 0.0, "GradEst perturbation radius; 0 = the paper's 1/sqrt(#runs)"),
+    _p('rescale', 0.0, 'g <- rescale * g/|g| when > 0 (cartpole appendix: 10); 0 = off'),
+    _p('episodes', _LEARNER.episodes, 'episodes per update (score estimator)'),
+    _p('gamma', _LEARNER.gamma, 'discount factor in (0, 1)'),
+    _p('episode_length', 30, 'ticks per episode (lt)'),
+    _p('dwell_ticks', 1, 'resample the controller only every k ticks'),
+    _p('seed', _LEARNER.seed, "the run's seed (selection and learner streams)"),
+    _p('iterations', 0, 'stop after this many updates; 0 = run until shut down'),
+    _p('theta0', _LEARNER.theta0, 'initial weight of every controller'),
+    _p('result_path', '', "JSON result written at the end; '' = none"),
+    _p('checkpoint_path', '', "learner state written atomically after every update; '' = none"),
+    _p('resume', False, 'continue from checkpoint_path'),
+    _p('reset_timeout', 5.0, 's per reset attempt'),
+    _p('reset_retries', 3, 'reset attempts after the first before the run ends with an error'),
+    _p('command_limit', 0.0, 'commands with |value| above it are rejected when > 0; 0 = no limit'),
+    _p('lock_topic', '', "std_msgs/Bool emergency lock; '' = none"),
+    _p('lock_timeout', 0.0, 'dead-man: a lock topic silent this long locks, when > 0; 0 = off'),
+    _p('plant_timeout', 5.0, 's without state, reward or reset answer: stop with exit code 3'),
+    _p('executor', 'events', 'rclpy executor: events or single'),
+    _p('wait_for_observers', 0, 'start only when this many subscribers hear ~/selected (a recorder)'),
+)
+MIXER_DEFAULTS = {p.name: p.default for p in MIXER_PARAMETERS}
+# Per input (twist_mux style), ``inputs.<name>.<key>``; the topic default is ``<name>/command``.
+INPUT_DEFAULTS = {'timeout': 0.5}
+
+
+@dataclass(frozen=True)
+class InputConfig:
+    """One base controller's input, twist_mux style: its command topic and freshness timeout (s)."""
+
+    name: str
+    topic: str
+    timeout: float
+
+
+@dataclass(frozen=True)
+class MixerConfig:
+    """The checked mixer settings (see :data:`MIXER_PARAMETERS` for each one's meaning).
+
+    ``None`` is "not set": no iteration limit, no command limit, no lock topic or dead-man, no
+    reset service, no result or checkpoint file.
+    """
+
+    controllers: tuple
+    inputs: tuple
+    learner: LearnerSettings = field(default_factory=LearnerSettings)
+    command_type: str = MIXER_DEFAULTS['command_type']
+    output_topic: str = MIXER_DEFAULTS['output_topic']
+    state_topic: str = MIXER_DEFAULTS['state_topic']
+    state_type: str = MIXER_DEFAULTS['state_type']
+    reward_topic: str = MIXER_DEFAULTS['reward_topic']
+    reset_service: str | None = MIXER_DEFAULTS['reset_service']
+    mode: str = MIXER_DEFAULTS['mode']
+    rate: float = MIXER_DEFAULTS['rate']
+    episode_length: int = MIXER_DEFAULTS['episode_length']
+    dwell_ticks: int = MIXER_DEFAULTS['dwell_ticks']
+    iterations: int | None = None
+    result_path: str | None = None
+    checkpoint_path: str | None = None
+    resume: bool = False
+    reset_timeout: float = MIXER_DEFAULTS['reset_timeout']
+    reset_retries: int = MIXER_DEFAULTS['reset_retries']
+    command_limit: float | None = None
+    lock_topic: str | None = None
+    lock_timeout: float | None = None
+    plant_timeout: float = MIXER_DEFAULTS['plant_timeout']
+    executor: str = MIXER_DEFAULTS['executor']
+    wait_for_observers: int = MIXER_DEFAULTS['wait_for_observers']
+
+    @property
+    def lockstep(self) -> bool:
+        return self.mode == 'lockstep'
+
+    @classmethod
+    def from_params(cls, params: dict) -> 'MixerConfig':
+        """Validate a flat parameter dict (ROS names; missing keys take their defaults)."""
+        p = {**MIXER_DEFAULTS, **params}
+        names = [n for n in list(p.get('controllers') or []) if n != '']
+        if not names:
+            raise ValueError("parameter 'controllers' must list at least one controller name, got []")
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"parameter 'controllers' has duplicate names {dup}; names must be unique")
+        for n in names:
+            if not n.replace('_', 'a').isalnum() or n[0].isdigit():
+                raise ValueError(f"parameter 'controllers': {n!r} is not a valid ROS name "
+                                 '(letters, digits and _, not starting with a digit)')
+        inputs = tuple(InputConfig(n, str(p.get(f'inputs.{n}.topic') or f'{n}/command'),
+                                   _number(p, f'inputs.{n}.timeout', INPUT_DEFAULTS['timeout'], positive=True))
+                       for n in names)
+        mode = p['mode']
+        if mode not in MODES:
+            raise ValueError(f"parameter 'mode' must be one of {list(MODES)}, got {mode!r}")
+        if p['estimator'] not in ROLLOUT_ESTIMATORS:
+            raise ValueError(f"parameter 'estimator' must be one of {list(ROLLOUT_ESTIMATORS)} (a plant has no "
+                             f"exact gradient oracle), got {p['estimator']!r}")
+        for key in ('output_topic', 'state_topic', 'reward_topic', 'command_type'):
+            if not str(p[key]).strip():
+                raise ValueError(f'parameter {key!r} must not be empty')
+        if p['executor'] not in ('events', 'single'):
+            raise ValueError(f"parameter 'executor' must be 'events' or 'single', got {p['executor']!r}")
+        command_limit = _number(p, 'command_limit', zero_ok=True)
+        lock_timeout = _number(p, 'lock_timeout', zero_ok=True)
+        iterations = _integer(p, 'iterations', zero_ok=True)
+        cfg = cls(
+            controllers=tuple(names), inputs=inputs, learner=learner_settings(p),
+            command_type=str(p['command_type']), output_topic=str(p['output_topic']),
+            state_topic=str(p['state_topic']), state_type=str(p['state_type']),
+            reward_topic=str(p['reward_topic']), reset_service=str(p['reset_service']) or None,
+            mode=mode, rate=_number(p, 'rate', positive=True),
+            episode_length=_integer(p, 'episode_length'), dwell_ticks=_integer(p, 'dwell_ticks'),
+            iterations=iterations or None,
+            result_path=str(p['result_path']) or None, checkpoint_path=str(p['checkpoint_path']) or None,
+            resume=bool(p['resume']),
+            reset_timeout=_number(p, 'reset_timeout', positive=True),
+            reset_retries=_integer(p, 'reset_retries', zero_ok=True),
+            command_limit=command_limit or None, lock_topic=str(p['lock_topic']) or None,
+            lock_timeout=lock_timeout or None, plant_timeout=_number(p, 'plant_timeout', positive=True),
+            executor=str(p['executor']), wait_for_observers=_integer(p, 'wait_for_observers', zero_ok=True),
+        )
+        if cfg.resume and not cfg.checkpoint_path:
+            raise ValueError("parameter 'resume' is true but 'checkpoint_path' is empty")
+        return cfg
+
+
+def learner_settings(params: dict) -> LearnerSettings:
+    """The learner settings of a flat mixer parameter dict (missing keys: their defaults)."""
+    p = {**MIXER_DEFAULTS, **params}
+    gamma = _number(p, 'gamma')
+    if not (0.0 < gamma < 1.0):
+        raise ValueError(f"parameter 'gamma' must lie in (0, 1), got {gamma}")
+    seed = _integer(p, 'seed', zero_ok=True, what='a non-negative integer')
+    alpha = _number(p, 'alpha', zero_ok=True)
+    rescale = _number(p, 'rescale', zero_ok=True)
+    return LearnerSettings(
+        estimator=str(p['estimator']), learning_rate=_number(p, 'learning_rate', positive=True),
+        gamma=gamma, seed=seed, runs=_integer(p, 'runs'), rollouts=_integer(p, 'rollouts'),
+        alpha=alpha or None, rescale=rescale or None, episodes=_integer(p, 'episodes'),
+        theta0=_number(p, 'theta0'))
+
+
+def _number(p: dict, key: str, default=None, *, positive=False, zero_ok=False) -> float:
+    """A finite float; ``positive``: > 0; ``zero_ok``: >= 0. Refused naming the parameter."""
+    raw = p.get(key, default)
+    try:
+        if isinstance(raw, bool):
+            raise TypeError
+        v = float(raw)
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f'parameter {key!r} must be a number, got {raw!r}') from None
+    if not math.isfinite(v):
+        raise ValueError(f'parameter {key!r} must be finite, got {v}')
+    if positive and v <= 0:
+        raise ValueError(f'parameter {key!r} must be > 0, got {v}')
+    if zero_ok and v < 0:
+        extra = ' (0 means not set)' if key in MIXER_DEFAULTS and MIXER_DEFAULTS[key] == 0 else ''
+        raise ValueError(f'parameter {key!r} must be >= 0{extra}, got {v}')
+    return v
+
+
+def _integer(p: dict, key: str, *, zero_ok=False, what=None) -> int:
+    """A whole number > 0 (>= 0 with ``zero_ok``). Refused naming the parameter."""
+    raw = p.get(key)
+    try:
+        if isinstance(raw, bool):
+            raise TypeError
+        v = int(raw)
+        if float(raw) != v:
+            raise ValueError
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f'parameter {key!r} must be {what or "an integer"}, got {raw!r}') from None
+    if v < 0 or (v == 0 and not zero_ok):
+        raise ValueError(f'parameter {key!r} must be {what or (">= 0" if zero_ok else "> 0")}, got {v}')
+    return v
