@@ -282,7 +282,7 @@ def parse_wrench_force_x(buf):
 
 
 # What the mixer validates of a command, read from its bytes. The numbers come in the order of
-# improper_mixer.mixer_core.command_values on the deserialised message (which walks the fields
+# improper_mixer.mixer.command_values on the deserialised message (which walks the fields
 # depth first, the last nested field first), so a rejection names the same value either way.
 def joint_state_numbers(buf):
     """(header.stamp in ns, every float of the message) of a serialized sensor_msgs/JointState."""

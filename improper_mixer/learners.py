@@ -112,6 +112,7 @@ class _PlannedLearner:
         self._asked = 0
         self._told = 0
         self._results: list[est.EpisodeResults] = []  # the parts told so far, in order
+        self._initial = None  # (theta, probabilities) before the first update
 
     # -- planning -------------------------------------------------------------------------------
     def _make_plan(self) -> PlanBatch:  # pragma: no cover - abstract
@@ -126,6 +127,9 @@ class _PlannedLearner:
         # Drawing the plan advances rng and next_key; a checkpoint taken while the plan is in
         # progress must hold the state before it, so that resuming replays the same plan.
         self._plan_start = (self.rng.bit_generator.state, self.next_key)  # a fresh dict
+        if self._initial is None and self.iteration == 0:
+            # the parameters before any update: the first entry of theta_history()
+            self._initial = (np.array(self.theta, dtype=np.float64), np.array(self.probabilities, dtype=np.float64))
 
     def _install_plan(self, plan: PlanBatch):
         self._plan = plan
@@ -224,6 +228,17 @@ class _PlannedLearner:
         self._results = []
         return record
 
+    # -- history ---------------------------------------------------------------------------------
+    def theta_history(self) -> list:
+        """theta before the first update, then after each update (arrays)."""
+        first = [self._initial[0]] if self._initial is not None else [np.array(self.theta, dtype=np.float64)]
+        return first + [r.theta for r in self.history]
+
+    def probability_history(self) -> list:
+        """The mixture before the first update, then after each update (arrays)."""
+        first = [self._initial[1]] if self._initial is not None else [np.array(self.probabilities, dtype=np.float64)]
+        return first + [r.probabilities for r in self.history]
+
     # -- checkpoints -----------------------------------------------------------------------------
     def state_dict(self) -> dict:
         """Everything needed to resume after the last completed update (JSON-serialisable)."""
@@ -237,6 +252,10 @@ class _PlannedLearner:
             'next_key': next_key,
             'rng': copy.deepcopy(rng_state),
             'params': self._params_state(),
+            'initial': None if self._initial is None else [a.tolist() for a in self._initial],
+            'history': [{'iteration': r.iteration, 'theta': r.theta.tolist(), 'probabilities': r.probabilities.tolist(),
+                         'gradient': r.gradient.tolist(), 'mean_return': r.mean_return, 'episodes': r.episodes}
+                        for r in self.history],
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -246,6 +265,12 @@ class _PlannedLearner:
         self.next_key = int(state['next_key'])
         self.rng.bit_generator.state = state['rng']
         self._load_params(state['params'])
+        initial = state.get('initial')
+        self._initial = None if initial is None else tuple(np.asarray(a, dtype=np.float64) for a in initial)
+        self.history = [UpdateRecord(int(r['iteration']), np.asarray(r['theta'], dtype=np.float64),
+                                     np.asarray(r['probabilities'], dtype=np.float64),
+                                     np.asarray(r['gradient'], dtype=np.float64), float(r['mean_return']),
+                                     int(r['episodes'])) for r in state.get('history', [])]
         self._plan = None
         self._asked = 0
         self._told = 0

@@ -24,7 +24,7 @@ from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
 from improper_mixer import cdr  # noqa: E402
-from improper_mixer.mixer_core import command_is_valid, command_values, numbers_are_valid  # noqa: E402
+from improper_mixer.mixer import command_is_valid, command_values, numbers_are_valid  # noqa: E402
 
 texts = st.text(st.characters(codec='utf-8', exclude_characters='\0'), max_size=12)
 floats = st.floats(allow_nan=True, allow_infinity=True, width=64)

@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 from scipy import stats
 
 from improper_mixer.learners import make_learner
-from improper_mixer.mixer_core import EpisodePlayer, MixerConfig, command_is_valid, command_values
+from improper_mixer.mixer import EpisodePlayer, MixerConfig, command_is_valid, command_values
 from improper_mixer.scenarios import CONFIG_DIR, MIXER_DEFAULTS
 from test_faults_harness import ROOT, Graph, Probe, exe, ros_env
 
@@ -182,13 +182,16 @@ def test_fault_parameters_property(key, value):
     if key == 'inputs.a.timeout':
         got = cfg.inputs[0].timeout
         assert math.isfinite(got) and got > 0
-    elif key == 'command_limit':
-        assert cfg.command_limit == math.inf if value == 0 else (math.isfinite(cfg.command_limit) and
-                                                                 cfg.command_limit > 0)
+    elif key == 'command_limit':  # 0 is "no limit": None in the typed config
+        assert cfg.command_limit is None if value == 0 else (math.isfinite(cfg.command_limit) and
+                                                             cfg.command_limit > 0)
     elif key == 'gamma':
-        assert 0 < cfg.gamma < 1
+        assert 0 < cfg.learner.gamma < 1
     elif key == 'theta0':
-        assert math.isfinite(cfg.theta0)
+        assert math.isfinite(cfg.learner.theta0)
+    elif key in ('alpha', 'rescale', 'lock_timeout'):  # 0 is "not set": None
+        got = getattr(cfg.learner if key != 'lock_timeout' else cfg, key)
+        assert got is None if value == 0 else (math.isfinite(got) and got > 0)
     else:
         got = getattr(cfg, key)
         assert math.isfinite(got) and (got >= 0 if key != 'plant_timeout' else got > 0)

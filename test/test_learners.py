@@ -271,7 +271,9 @@ def test_checkpoint_round_trip_resumes_identically(estimator, crn):
     runner2 = OfflineRunner(mdp, controllers, 80, 0.9, seed=7, common_random_numbers=crn)
     runner2.episodes_done[:] = runner.episodes_done
     run_offline(estimator, 7, 3, learners=[resumed], runner=runner2)
-    assert thetas(resumed).tobytes() == thetas(reference[0])[3:].tobytes()
+    # the history is checkpointed with the learner: the resumed one holds all six updates
+    assert thetas(resumed).tobytes() == thetas(reference[0]).tobytes()
+    assert [t.tobytes() for t in resumed.theta_history()] == [t.tobytes() for t in reference[0].theta_history()]
     assert resumed.theta.tobytes() == reference[0].theta.tobytes()
 
 

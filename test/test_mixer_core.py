@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from scipy import stats
 
 from improper_mixer.learners import make_learner
-from improper_mixer.mixer_core import EpisodePlayer, MixerConfig, command_is_valid
+from improper_mixer.mixer import EpisodePlayer, MixerConfig, command_is_valid
 from improper_mixer.rollout import OfflineRunner
 from improper_mixer.scenarios import MIXER_DEFAULTS
 from improper_mixer.streams import PLANT, EpisodeStream
@@ -26,7 +26,7 @@ def params(**kw):
 
 def test_defaults_are_valid():
     cfg = MixerConfig.from_params(params())
-    assert cfg.controllers == ['a', 'b']
+    assert cfg.controllers == ('a', 'b')
     assert [i.topic for i in cfg.inputs] == ['a/command', 'b/command']
     assert all(i.timeout == 0.5 for i in cfg.inputs)
 
@@ -69,7 +69,7 @@ def test_numeric_parameters_property(key, value):
     except ValueError as exc:
         assert key in str(exc)
         return
-    got = getattr(cfg, key)
+    got = getattr(cfg.learner if hasattr(cfg.learner, key) else cfg, key)
     assert math.isfinite(got) and got > 0
 
 
