@@ -22,12 +22,10 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tempfile
 import time
 from functools import partial
 
 import rclpy
-import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
@@ -42,34 +40,13 @@ from std_srvs.srv import Trigger
 
 from .cdr import NUMBER_READERS, STAMP, JointStatePacker, parse_joint_state, stamp_reader
 from .config import INPUT_DEFAULTS, MIXER_PARAMETERS, MixerConfig
+from .files import atomic_write_json
 from .mixer import WATCHDOG_S, Mixer, Phase, command_values
 from .ros_types import message_class, type_name
-from .ros_util import LATCHED_QOS, STREAM_QOS, fail, set_stamp, spin, stamp_ns
+from .ros_util import LATCHED_QOS, STREAM_QOS, check_params_files, fail, set_stamp, spin, stamp_ns
 
 _GRAPH_POLL_S = 0.2     # the graph is ready when two polls this far apart find it ready
 _WAITING_LOG_S = 5.0
-
-
-def atomic_write_json(path: str, data) -> None:
-    """Write JSON so that a crash at any moment leaves either the old or the new file."""
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix='.tmp-', suffix='.json')
-    try:
-        with os.fdopen(fd, 'w') as f:
-            json.dump(data, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        dfd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 class MixerNode(Node):
@@ -341,27 +318,9 @@ def _typed(key, name):
         raise ValueError(f'parameter {key!r}: {exc}') from None
 
 
-def _check_params_files(argv) -> None:
-    """Every ``--params-file`` is readable YAML (rcl would only say "Couldn't parse params file")."""
-    argv = list(argv)
-    for i, a in enumerate(argv[:-1]):
-        if a == '--params-file':
-            path = argv[i + 1]
-            try:
-                with open(path) as f:
-                    yaml.safe_load(f)
-            except OSError as exc:
-                raise ValueError(f'cannot read the parameters file {path}: {exc.strerror}') from None
-            except yaml.YAMLError as exc:
-                mark = getattr(exc, 'problem_mark', None)
-                where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark is not None else ''
-                raise ValueError(f'the parameters file {path} is not valid YAML: '
-                                 f"{getattr(exc, 'problem', None) or exc}{where}") from None
-
-
 def main(args=None):
     try:
-        _check_params_files(sys.argv if args is None else args)
+        check_params_files(sys.argv if args is None else args)
         rclpy.init(args=args)
     except ValueError as exc:
         fail('mixer', str(exc))

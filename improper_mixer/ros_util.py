@@ -8,10 +8,11 @@ import sys
 import threading
 
 import rclpy
+import yaml
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ['make_executor', 'spin', 'spin_nodes', 'stamp_ns', 'set_stamp', 'fail', 'STREAM_QOS', 'LATCHED_QOS',
+__all__ = ['check_params_files', 'make_executor', 'spin', 'spin_nodes', 'stamp_ns', 'set_stamp', 'fail', 'STREAM_QOS', 'LATCHED_QOS',
            'CLOCK_QOS', 'DEFAULT_EXECUTOR']
 
 # Lockstep traffic: reliable, and a publisher history deep enough to resend what a starved
@@ -138,3 +139,21 @@ def fail(node_name: str, message: str, code: int = 2):
     context.try_shutdown()
     context.destroy()
     sys.exit(code)
+
+
+def check_params_files(argv) -> None:
+    """Every ``--params-file`` is readable YAML (rcl would only say "Couldn't parse params file")."""
+    argv = list(argv)
+    for i, a in enumerate(argv[:-1]):
+        if a == '--params-file':
+            path = argv[i + 1]
+            try:
+                with open(path) as f:
+                    yaml.safe_load(f)
+            except OSError as exc:
+                raise ValueError(f'cannot read the parameters file {path}: {exc.strerror}') from None
+            except yaml.YAMLError as exc:
+                mark = getattr(exc, 'problem_mark', None)
+                where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark is not None else ''
+                raise ValueError(f'the parameters file {path} is not valid YAML: '
+                                 f"{getattr(exc, 'problem', None) or exc}{where}") from None
