@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from .estimators import ROLLOUT_ESTIMATORS
 from .learners import LearnerSettings
 
-__all__ = ['ParameterSpec', 'MIXER_PARAMETERS', 'MIXER_DEFAULTS', 'MODES', 'INPUT_DEFAULTS', 'InputConfig',
+__all__ = ['ParameterSpec', 'MIXER_PARAMETERS', 'MIXER_DEFAULTS', 'DYNAMIC_PARAMETERS', 'ON_FINISH', 'MODES', 'INPUT_DEFAULTS', 'InputConfig',
            'MixerConfig', 'learner_settings']
 
 MODES = ('lockstep', 'realtime')
@@ -27,15 +27,22 @@ _LEARNER = LearnerSettings()
 
 @dataclass(frozen=True)
 class ParameterSpec:
-    """One mixer parameter as ROS sees it: name, default (ROS type), what it means."""
+    """One mixer parameter as ROS sees it: name, default (ROS type), what it means, whether it
+    may change while the node runs (``ros2 param set``; otherwise read-only), and its range
+    (inclusive bounds for ``ros2 param describe``; the exact rule is in the description)."""
 
     name: str
     default: object
     description: str
+    dynamic: bool = False
+    range: tuple | None = None
 
 
-def _p(name, default, description):
-    return ParameterSpec(name, default, description)
+def _p(name, default, description, dynamic=False, range=None):  # noqa: A002 - the ROS word
+    return ParameterSpec(name, default, description, dynamic, range)
+
+
+_POSITIVE = (0.0, math.inf)
 
 
 MIXER_PARAMETERS = (
@@ -47,33 +54,43 @@ MIXER_PARAMETERS = (
     _p('reward_topic', 'plant/reward', 'per-tick reward, JointState name=[reward, terminated]'),
     _p('reset_service', 'plant/reset', "std_srvs/Trigger reset of the plant; '' = none (episodes are windows)"),
     _p('mode', 'lockstep', f'one of {", ".join(MODES)}'),
-    _p('rate', 50.0, 'realtime mode: mixer ticks per second'),
+    _p('rate', 50.0, 'realtime mode: mixer ticks per second (> 0)', range=_POSITIVE),
     _p('estimator', _LEARNER.estimator, f'gradient estimator: one of {", ".join(ROLLOUT_ESTIMATORS)}'),
-    _p('learning_rate', _LEARNER.learning_rate, 'step size eta (> 0)'),
-    _p('runs', _LEARNER.runs, 'GradEst #runs (Algorithm 4)'),
-    _p('rollouts', _LEARNER.rollouts, 'GradEst #rollouts per run (Algorithm 4)'),
+    _p('learning_rate', _LEARNER.learning_rate, 'step size eta (> 0); applies from the next update', True, _POSITIVE),
+    _p('runs', _LEARNER.runs, 'GradEst #runs (Algorithm 4), >= 1', range=(1, 1 << 31)),
+    _p('rollouts', _LEARNER.rollouts, 'GradEst #rollouts per run (Algorithm 4), >= 1', range=(1, 1 << 31)),
     _p('alpha', 0.0, "GradEst perturbation radius; 0 = the paper's 1/sqrt(#runs)"),
     _p('rescale', 0.0, 'g <- rescale * g/|g| when > 0 (cartpole appendix: 10); 0 = off'),
-    _p('episodes', _LEARNER.episodes, 'episodes per update (score estimator)'),
-    _p('gamma', _LEARNER.gamma, 'discount factor in (0, 1)'),
-    _p('episode_length', 30, 'ticks per episode (lt)'),
-    _p('dwell_ticks', 1, 'resample the controller only every k ticks'),
+    _p('episodes', _LEARNER.episodes, 'episodes per update (score estimator), >= 1', range=(1, 1 << 31)),
+    _p('gamma', _LEARNER.gamma, 'discount factor in (0, 1)', range=(0.0, 1.0)),
+    _p('episode_length', 30, 'ticks per episode (lt), >= 1', range=(1, 1 << 31)),
+    _p('dwell_ticks', 1, 'resample the controller only every k ticks (>= 1); applies from the next tick', True,
+       (1, 1 << 31)),
     _p('seed', _LEARNER.seed, "the run's seed (selection and learner streams)"),
-    _p('iterations', 0, 'stop after this many updates; 0 = run until shut down'),
+    _p('iterations', 0, 'updates before on_finish; 0 = run until shut down; checked at the next update', True,
+       (0, 1 << 31)),
     _p('theta0', _LEARNER.theta0, 'initial weight of every controller'),
     _p('result_path', '', "JSON result written at the end; '' = none"),
     _p('checkpoint_path', '', "learner state written atomically after every update; '' = none"),
     _p('resume', False, 'continue from checkpoint_path'),
-    _p('reset_timeout', 5.0, 's per reset attempt'),
-    _p('reset_retries', 3, 'reset attempts after the first before the run ends with an error'),
-    _p('command_limit', 0.0, 'commands with |value| above it are rejected when > 0; 0 = no limit'),
+    _p('reset_timeout', 5.0, 's per reset attempt (> 0)', range=_POSITIVE),
+    _p('reset_retries', 3, 'reset attempts after the first before the run ends with an error', range=(0, 1 << 31)),
+    _p('command_limit', 0.0, 'commands with |value| above it are rejected when > 0; 0 = no limit; applies at once',
+       True, _POSITIVE),
     _p('lock_topic', '', "std_msgs/Bool emergency lock; '' = none"),
-    _p('lock_timeout', 0.0, 'dead-man: a lock topic silent this long locks, when > 0; 0 = off'),
-    _p('plant_timeout', 5.0, 's without state, reward or reset answer: stop with exit code 3'),
+    _p('lock_timeout', 0.0, 'dead-man: a lock topic silent this long locks, when > 0; 0 = off; applies at once',
+       True, _POSITIVE),
+    _p('plant_timeout', 5.0, 's without state, reward or reset answer: stop with exit code 3 (> 0)', range=_POSITIVE),
     _p('executor', 'events', 'rclpy executor: events or single'),
-    _p('wait_for_observers', 0, 'start only when this many subscribers hear ~/selected (a recorder)'),
+    _p('wait_for_observers', 0, 'start only when this many subscribers hear ~/selected (a recorder)',
+       range=(0, 1 << 31)),
+    _p('learning', True, 'update theta from episode returns; false: mix with the current theta (deploy)', True),
+    _p('theta', None, 'initial theta, one per controller (unset: theta0 for every one)'),
+    _p('on_finish', 'stop', 'after iterations: stop (the node exits) or freeze (keep mixing, learning off)'),
 )
 MIXER_DEFAULTS = {p.name: p.default for p in MIXER_PARAMETERS}
+DYNAMIC_PARAMETERS = frozenset(p.name for p in MIXER_PARAMETERS if p.dynamic)
+ON_FINISH = ('stop', 'freeze')
 # Per input (twist_mux style), ``inputs.<name>.<key>``; the topic default is ``<name>/command``.
 INPUT_DEFAULTS = {'timeout': 0.5}
 
@@ -120,6 +137,8 @@ class MixerConfig:
     plant_timeout: float = MIXER_DEFAULTS['plant_timeout']
     executor: str = MIXER_DEFAULTS['executor']
     wait_for_observers: int = MIXER_DEFAULTS['wait_for_observers']
+    learning: bool = True
+    on_finish: str = 'stop'
 
     @property
     def lockstep(self) -> bool:
@@ -153,11 +172,15 @@ class MixerConfig:
                 raise ValueError(f'parameter {key!r} must not be empty')
         if p['executor'] not in ('events', 'single'):
             raise ValueError(f"parameter 'executor' must be 'events' or 'single', got {p['executor']!r}")
+        if p['on_finish'] not in ON_FINISH:
+            raise ValueError(f"parameter 'on_finish' must be one of {list(ON_FINISH)}, got {p['on_finish']!r}")
+        if not isinstance(p['learning'], bool):
+            raise ValueError(f"parameter 'learning' must be true or false, got {p['learning']!r}")
         command_limit = _number(p, 'command_limit', zero_ok=True)
         lock_timeout = _number(p, 'lock_timeout', zero_ok=True)
         iterations = _integer(p, 'iterations', zero_ok=True)
         cfg = cls(
-            controllers=tuple(names), inputs=inputs, learner=learner_settings(p),
+            controllers=tuple(names), inputs=inputs, learner=learner_settings(p, len(names)),
             command_type=str(p['command_type']), output_topic=str(p['output_topic']),
             state_topic=str(p['state_topic']), state_type=str(p['state_type']),
             reward_topic=str(p['reward_topic']), reset_service=str(p['reset_service']) or None,
@@ -171,15 +194,27 @@ class MixerConfig:
             command_limit=command_limit or None, lock_topic=str(p['lock_topic']) or None,
             lock_timeout=lock_timeout or None, plant_timeout=_number(p, 'plant_timeout', positive=True),
             executor=str(p['executor']), wait_for_observers=_integer(p, 'wait_for_observers', zero_ok=True),
+            learning=p['learning'], on_finish=p['on_finish'],
         )
         if cfg.resume and not cfg.checkpoint_path:
             raise ValueError("parameter 'resume' is true but 'checkpoint_path' is empty")
         return cfg
 
 
-def learner_settings(params: dict) -> LearnerSettings:
-    """The learner settings of a flat mixer parameter dict (missing keys: their defaults)."""
+def learner_settings(params: dict, n_controllers: int | None = None) -> LearnerSettings:
+    """The learner settings of a flat mixer parameter dict (missing keys: their defaults).
+    A ``theta`` list must hold one finite number per controller (``n_controllers``)."""
     p = {**MIXER_DEFAULTS, **params}
+    theta0 = _number(p, 'theta0')
+    if p.get('theta') is not None and len(p['theta']):
+        theta = p['theta']
+        if isinstance(theta, (str, bytes)) or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                        and math.isfinite(x) for x in theta):
+            raise ValueError(f"parameter 'theta' must be a list of finite numbers, got {theta!r}")
+        if n_controllers is not None and len(theta) != n_controllers:
+            raise ValueError(f"parameter 'theta' must hold one number per controller ({n_controllers}), "
+                             f'got {len(theta)}')
+        theta0 = tuple(float(x) for x in theta)
     gamma = _number(p, 'gamma')
     if not (0.0 < gamma < 1.0):
         raise ValueError(f"parameter 'gamma' must lie in (0, 1), got {gamma}")
@@ -190,7 +225,7 @@ def learner_settings(params: dict) -> LearnerSettings:
         estimator=str(p['estimator']), learning_rate=_number(p, 'learning_rate', positive=True),
         gamma=gamma, seed=seed, runs=_integer(p, 'runs'), rollouts=_integer(p, 'rollouts'),
         alpha=alpha or None, rescale=rescale or None, episodes=_integer(p, 'episodes'),
-        theta0=_number(p, 'theta0'))
+        theta0=theta0)
 
 
 def _number(p: dict, key: str, default=None, *, positive=False, zero_ok=False) -> float:

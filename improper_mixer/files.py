@@ -5,7 +5,9 @@ import json
 import os
 import tempfile
 
-__all__ = ['atomic_write_json']
+import yaml
+
+__all__ = ['atomic_write_json', 'load_yaml_strict']
 
 
 def atomic_write_json(path: str, data) -> None:
@@ -28,3 +30,26 @@ def atomic_write_json(path: str, data) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """SafeLoader that refuses a mapping with a repeated key (PyYAML keeps the last silently)."""
+
+
+def _mapping_without_duplicates(loader, node, deep=False):
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f'duplicate key {key!r} (line {key_node.start_mark.line + 1})', key_node.start_mark)
+        seen.add(key)
+    return yaml.SafeLoader.construct_mapping(loader, node, deep=True)
+
+
+_StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping_without_duplicates)
+
+
+def load_yaml_strict(text: str):
+    """``yaml.safe_load`` that raises ``yaml.YAMLError`` on a duplicate key in any mapping."""
+    return yaml.load(text, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass

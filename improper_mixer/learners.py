@@ -571,8 +571,8 @@ class LearnerSettings:
         g <- rescale * g/||g|| (the cartpole appendix uses 10); None: off.
     episodes : int
         Episodes per update of the score estimator.
-    theta0 : float
-        Initial weight of every controller (the paper: 1).
+    theta0 : float or tuple of float
+        Initial weight of every controller (the paper: 1), or one weight per controller.
     """
 
     estimator: str = 'paper'
@@ -584,7 +584,7 @@ class LearnerSettings:
     alpha: float | None = None
     rescale: float | None = None
     episodes: int = 10
-    theta0: float = 1.0
+    theta0: float | tuple = 1.0
 
     def build(self, n_controllers: int, trial: int = 0, gradient_fn=None,
               common_random_numbers: bool = True) -> SoftmaxPG:

@@ -61,11 +61,12 @@ from typing import Protocol
 import numpy as np
 
 from .config import MixerConfig
+from .learners import RolloutPlan
 from .policy import cumulative, sample_index
 from .rollout import accumulate_return
 from .streams import SELECTION, EpisodeStream
 
-__all__ = ['Phase', 'TRANSITIONS', 'InputState', 'Effects', 'Mixer', 'EpisodePlayer', 'RESEND_S',
+__all__ = ['Phase', 'TRANSITIONS', 'DEPLOY_KEYS', 'InputState', 'Effects', 'Mixer', 'EpisodePlayer', 'RESEND_S',
            'WATCHDOG_S', 'OK', 'WARN', 'ERROR', 'command_values', 'command_is_valid', 'numbers_are_valid']
 
 # Lockstep: a forwarded command whose reward has not come after this long is published again
@@ -74,6 +75,8 @@ __all__ = ['Phase', 'TRANSITIONS', 'InputState', 'Effects', 'Mixer', 'EpisodePla
 RESEND_S = 1.0
 # The watchdog period (steady clock): the pace of safe commands while locked or stalled.
 WATCHDOG_S = 0.02
+# Selection-stream keys of episodes played without learning (deploy): apart from the learner's.
+DEPLOY_KEYS = 1 << 40
 # Diagnostic levels, as diagnostic_msgs/DiagnosticStatus numbers them.
 OK, WARN, ERROR = 0, 1, 2
 _NS = 1_000_000_000
@@ -192,7 +195,11 @@ class Mixer:
         self.ticks = 0
         self.episodes = 0
         self.safe_commands = 0
-        self.plan = None
+        self.plan = None             # the learner's plan of the episode to play (kept until told)
+        self.learning = cfg.learning
+        self.frozen = False          # on_finish: freeze reached: mixing with the learned theta
+        self.episode_learns = False  # the current episode's result goes to the learner
+        self.deploy_episodes = 0
         # the tick: its state's stamp, the controller drawn for it, what was sent for it
         self.start_stamp = -1        # stamp of the episode's first state (from the reset's answer)
         self.tick_stamp = -1
@@ -429,12 +436,19 @@ class Mixer:
 
     # -- the episode -----------------------------------------------------------------------------
     def _start_episode(self) -> None:
-        if self.cfg.iterations and self.learner.iteration >= self.cfg.iterations:
-            self._finish()  # resumed from a checkpoint of the last update
+        if self.learning and self._iterations_reached():
+            self._iterations_done()  # resumed from a checkpoint of the last update
             return
-        if self.plan is None:
-            self.plan = self.learner.ask()
-        self.player.begin(self.plan)
+        if self.learning:
+            if self.plan is None:
+                self.plan = self.learner.ask()
+            plan = self.plan
+        else:  # deploy: the current mixture, on selection keys of its own; nothing is told
+            plan = RolloutPlan(np.array(self.learner.theta), np.array(self.learner.probabilities),
+                               DEPLOY_KEYS + self.deploy_episodes, -1)
+            self.deploy_episodes += 1
+        self.episode_learns = self.learning
+        self.player.begin(plan)
         self.tick_stamp = -1
         self.selected = -1
         self.forwarded = False
@@ -519,8 +533,27 @@ class Mixer:
     def _sent(self, payload, stamp: int) -> None:
         self.sent, self.sent_t0, self.resends = (payload, stamp), self.clock(), 0
 
+    def _iterations_reached(self) -> bool:
+        return bool(self.cfg.iterations) and self.learner.iteration >= self.cfg.iterations and not self.frozen
+
+    def _iterations_done(self) -> None:
+        """``iterations`` updates made: stop, or (``on_finish: freeze``) keep mixing without learning."""
+        if self.cfg.on_finish == 'stop':
+            self._finish()
+            return
+        self.frozen = True
+        self.learning = False
+        self.out.write_result(self.result())
+        self.out.log('info', f'finished {self.learner.iteration} updates: frozen, mixing with probabilities '
+                             f'{np.array2string(self.learner.probabilities, precision=4)}, learning off')
+        self.out.publish_diagnostics()
+        self._start_episode()
+
     def _end_episode(self) -> None:
         self.episodes += 1
+        if not self.episode_learns:   # played without learning, or learning was switched off in it
+            self._start_episode()
+            return
         record = self.player.tell(self.learner)
         self.plan = None
         if record is not None:
@@ -531,10 +564,41 @@ class Mixer:
                                  f'mean return {record.mean_return:.3f}')
             if self.cfg.checkpoint_path:
                 self.out.save_checkpoint(self.checkpoint())
-            if self.cfg.iterations and self.learner.iteration >= self.cfg.iterations:
-                self._finish()
+            if self._iterations_reached():
+                self._iterations_done()
                 return
         self._start_episode()
+
+    # -- runtime changes -------------------------------------------------------------------------
+    def set_learning(self, on: bool) -> str:
+        """Switch learning on or off (deploy). Off: the episode under way is not told to the
+        learner (its plan is kept and replayed when learning resumes); the current mixture is
+        played. Returns what happened, for the caller to report."""
+        on = bool(on)
+        if on == self.learning:
+            return f'learning was already {"on" if on else "off"}'
+        self.learning = on
+        if not on:
+            self.episode_learns = False
+        self.frozen = self.frozen and not on
+        text = ('learning on: from the next episode' if on else
+                'learning off: mixing with the current theta, nothing is told to the learner')
+        self.out.log('info', text)
+        return text
+
+    def reconfigure(self, cfg: MixerConfig) -> None:
+        """Apply a checked config whose dynamic settings changed (config.DYNAMIC_PARAMETERS):
+        input timeouts and the command limit at once, dwell_ticks from the next tick, the step
+        size and iterations at the next update, learning from the next episode."""
+        self.cfg = cfg
+        self._timeout_ns = [int(i.timeout * _NS) for i in cfg.inputs]
+        for inp, new in zip(self.inputs, cfg.inputs):
+            inp.timeout = new.timeout
+        self.limit = cfg.command_limit if cfg.command_limit is not None else math.inf
+        self.player.dwell = cfg.dwell_ticks
+        if hasattr(self.learner, 'learning_rate'):  # a learner setting, read at its next update
+            self.learner.learning_rate = cfg.learner.learning_rate
+        self.set_learning(cfg.learning)
 
     # -- lock ------------------------------------------------------------------------------------
     def _check_lock(self, now: int) -> bool:
@@ -632,7 +696,8 @@ class Mixer:
         theta = json.dumps([round(float(x), 6) for x in self.learner.theta])
         rows.append(('mixer: learner', level, message, None, [
             ('iteration', str(self.learner.iteration)), ('episodes', str(self.episodes)),
-            ('ticks', str(self.ticks)), ('safe_commands', str(self.safe_commands)), ('theta', theta)]))
+            ('ticks', str(self.ticks)), ('safe_commands', str(self.safe_commands)), ('theta', theta),
+            ('mode', 'learning' if self.learning else 'frozen' if self.frozen else 'deploy')]))
         return rows
 
 

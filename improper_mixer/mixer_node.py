@@ -19,7 +19,10 @@ topic and the output are matched, on two polls 0.2 s apart.
 """
 from __future__ import annotations
 
+import array
+import copy
 import json
+import math
 import os
 import sys
 import time
@@ -27,7 +30,7 @@ from functools import partial
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException, ParameterException, ParameterUninitializedException
 from rclpy.node import Node
@@ -36,14 +39,15 @@ from rclpy.serialization import deserialize_message
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray, MultiArrayDimension
-from std_srvs.srv import Trigger
+from std_srvs.srv import SetBool, Trigger
 
 from .cdr import NUMBER_READERS, STAMP, JointStatePacker, parse_joint_state, stamp_reader
-from .config import INPUT_DEFAULTS, MIXER_PARAMETERS, MixerConfig
+from .config import DYNAMIC_PARAMETERS, INPUT_DEFAULTS, MIXER_PARAMETERS, MixerConfig
 from .files import atomic_write_json
 from .mixer import WATCHDOG_S, Mixer, Phase, command_values
 from .ros_types import message_class, type_name
-from .ros_util import LATCHED_QOS, STREAM_QOS, check_params_files, fail, set_stamp, spin, stamp_ns
+from .ros_util import (LATCHED_QOS, STREAM_QOS, check_known_parameters, check_params_files, cli_parameter_overrides,
+                       fail, set_stamp, spin, stamp_ns)
 
 _GRAPH_POLL_S = 0.2     # the graph is ready when two polls this far apart find it ready
 _WAITING_LOG_S = 5.0
@@ -52,18 +56,25 @@ _WAITING_LOG_S = 5.0
 class MixerNode(Node):
     """Parameters, topics and services of the mixer; the logic is :attr:`mixer`."""
 
-    def __init__(self, **kwargs):
+    def __init__(self, argv=None, **kwargs):
+        """``argv``: the process's arguments; their ``-p`` values beat every parameters file."""
+        argv = list(sys.argv if argv is None else argv)
+        cli = cli_parameter_overrides(argv, 'mixer')
+        if cli:
+            kwargs['parameter_overrides'] = list(kwargs.get('parameter_overrides') or []) + cli
         super().__init__('mixer', **kwargs)
         try:
-            self._configure()
+            self._configure(argv)
         except BaseException:
             # A node that cannot run releases its DDS entities here, in order, rather than in the
             # interpreter's teardown (see ros_util.fail).
             self.destroy_node()
             raise
 
-    def _configure(self):
-        self.cfg = cfg = MixerConfig.from_params(self._declare_parameters())
+    def _configure(self, argv):
+        self._values = self._declare_parameters()
+        check_known_parameters(self, argv)
+        self.cfg = cfg = MixerConfig.from_params(self._values)
         self.names = list(cfg.controllers)
         self.command_cls = _typed('command_type', cfg.command_type)
         self.stamped = hasattr(self.command_cls(), 'header')
@@ -97,6 +108,9 @@ class MixerNode(Node):
             self.create_subscription(Bool, cfg.lock_topic, lambda msg: mixer.on_lock(msg.data), 10)
         self.reset_client = self.create_client(Trigger, cfg.reset_service) if cfg.reset_service else None
 
+        self.create_service(SetBool, '~/set_learning', self._on_set_learning)
+        self._describe_parameters()
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._graph_polls = self._ready_polls = 0
         self.create_timer(WATCHDOG_S, self._watchdog, clock=steady)
@@ -110,19 +124,23 @@ class MixerNode(Node):
             f'iterations={cfg.iterations or "unbounded"})')
 
     # -- parameters ------------------------------------------------------------------------------
+    _ARRAY_TYPES = {'controllers': (Parameter.Type.STRING_ARRAY, 'a list of controller names (strings)'),
+                    'theta': (Parameter.Type.DOUBLE_ARRAY, 'a list of numbers')}
+
     def _declare_parameters(self) -> dict:
         values = {}
+        self._specs = {spec.name: spec for spec in MIXER_PARAMETERS}
         for spec in MIXER_PARAMETERS:
             descriptor = ParameterDescriptor(description=spec.description)
-            if spec.name == 'controllers':
+            if spec.name in self._ARRAY_TYPES:  # no default value: declared by type
+                kind, what = self._ARRAY_TYPES[spec.name]
                 try:
-                    self.declare_parameter(spec.name, Parameter.Type.STRING_ARRAY, descriptor)
+                    self.declare_parameter(spec.name, kind, descriptor)
                     values[spec.name] = list(self.get_parameter(spec.name).value or [])
                 except ParameterUninitializedException:
-                    values[spec.name] = []
+                    values[spec.name] = [] if spec.name == 'controllers' else None
                 except InvalidParameterTypeException as exc:
-                    raise ValueError("parameter 'controllers' must be a list of controller names (strings): "
-                                     f'{exc}') from None
+                    raise ValueError(f'parameter {spec.name!r} must be {what}: {exc}') from None
                 continue
             values[spec.name] = self._declare(spec.name, spec.default, descriptor)
         for n in dict.fromkeys(values['controllers']):  # MixerConfig names a duplicate or empty entry
@@ -131,8 +149,62 @@ class MixerNode(Node):
                     f'inputs.{n}.topic', f'{n}/command', ParameterDescriptor(description=f"topic of {n}'s commands"))
                 values[f'inputs.{n}.timeout'] = self._declare(
                     f'inputs.{n}.timeout', INPUT_DEFAULTS['timeout'],
-                    ParameterDescriptor(description=f's within which {n} must answer a tick, else it is masked'))
+                    ParameterDescriptor(description=f's within which {n} must answer a tick, else it is masked '
+                                                    '(> 0); applies at once'))
         return values
+
+    def _describe_parameters(self) -> None:
+        """Ranges and read-only flags on the declared parameters (after the start-up check, so
+        that a bad value is reported by MixerConfig's message, not by rclpy's range check)."""
+        for name, value in self._values.items():
+            if value is None:  # declared by type and unset (theta): _on_set_parameters refuses it
+                continue
+            spec = self._specs.get(name)
+            descriptor = copy.deepcopy(self.describe_parameter(name))  # rclpy hands out its own copy
+            dynamic = self._dynamic(name)
+            descriptor.read_only = not dynamic
+            bounds = spec.range if spec is not None else (0.0, math.inf) if name.endswith('.timeout') else None
+            if bounds is not None and isinstance(bounds[0], float):
+                descriptor.floating_point_range = [FloatingPointRange(from_value=bounds[0], to_value=bounds[1])]
+            elif bounds is not None:
+                descriptor.integer_range = [IntegerRange(from_value=bounds[0], to_value=bounds[1], step=1)]
+            self.set_descriptor(name, descriptor)
+
+    @staticmethod
+    def _dynamic(name: str) -> bool:
+        return name in DYNAMIC_PARAMETERS or (name.startswith('inputs.') and name.endswith('.timeout'))
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        """``ros2 param set``: a dynamic parameter is checked as at start-up (MixerConfig) and
+        applied (Mixer.reconfigure); rclpy refuses the read-only ones before this is called."""
+        changed = {p.name: (list(p.value) if isinstance(p.value, (tuple, array.array)) else p.value) for p in params}
+        fixed = [name for name in changed if not self._dynamic(name)]
+        if fixed:
+            return SetParametersResult(successful=False, reason=f'read-only while the node runs: {fixed}')
+        merged = {**self._values, **changed}
+        try:
+            cfg = MixerConfig.from_params(merged)
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        if cfg.learner.learning_rate != self.cfg.learner.learning_rate and \
+                not hasattr(self.mixer.learner, 'learning_rate'):
+            return SetParametersResult(successful=False, reason='this learner has no learning_rate')
+        self._values, self.cfg = merged, cfg
+        self.mixer.reconfigure(cfg)
+        self.get_logger().info('applied ' + ', '.join(f'{k}={v!r}' for k, v in changed.items()))
+        return SetParametersResult(successful=True)
+
+    def _on_set_learning(self, request, response):
+        if self.mixer.done:
+            response.success, response.message = False, f'the run is over ({self.mixer.phase.value})'
+            return response
+        response.message = self.mixer.set_learning(request.data)
+        response.success = True
+        # keep the parameter in step with the service (the callback sees no change and accepts)
+        self._values['learning'] = bool(request.data)
+        self.cfg = MixerConfig.from_params(self._values)
+        self.set_parameters([Parameter('learning', value=bool(request.data))])
+        return response
 
     def _declare(self, key, default, descriptor):
         """Declare one parameter. A double also takes an integer (``timeout: 1``), as the sim
@@ -327,7 +399,7 @@ def main(args=None):
     except Exception as exc:  # noqa: BLE001 - rcl's argument errors (RCLError)
         fail('mixer', f'cannot start with these arguments: {str(exc).splitlines()[0]}')
     try:
-        node = MixerNode()
+        node = MixerNode(argv=sys.argv if args is None else args)
     except (ValueError, ParameterException) as exc:
         fail('mixer', str(exc))
     t0 = time.monotonic()

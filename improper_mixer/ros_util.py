@@ -12,7 +12,10 @@ import yaml
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ['check_params_files', 'make_executor', 'spin', 'spin_nodes', 'stamp_ns', 'set_stamp', 'fail', 'STREAM_QOS', 'LATCHED_QOS',
+from .files import load_yaml_strict
+
+__all__ = ['check_params_files', 'params_files', 'cli_parameter_overrides', 'node_specific_keys',
+           'check_known_parameters', 'make_executor', 'spin', 'spin_nodes', 'stamp_ns', 'set_stamp', 'fail', 'STREAM_QOS', 'LATCHED_QOS',
            'CLOCK_QOS', 'DEFAULT_EXECUTOR']
 
 # Lockstep traffic: reliable, and a publisher history deep enough to resend what a starved
@@ -141,19 +144,113 @@ def fail(node_name: str, message: str, code: int = 2):
     sys.exit(code)
 
 
+def _ros_args_items(argv):
+    """(flag, value) pairs of every ``--ros-args ... [--]`` section of ``argv``."""
+    argv = list(argv or [])
+    out, inside, i = [], False, 0
+    while i < len(argv):
+        a = argv[i]
+        if a == '--ros-args':
+            inside = True
+        elif a == '--':
+            inside = False
+        elif inside and i + 1 < len(argv) and a in ('-p', '--param', '--params-file', '-r', '--remap'):
+            out.append((a, argv[i + 1]))
+            i += 1
+        i += 1
+    return out
+
+
+def params_files(argv) -> list:
+    """The ``--params-file`` paths of ``argv``'s --ros-args sections, in order."""
+    return [v for f, v in _ros_args_items(argv) if f == '--params-file']
+
+
 def check_params_files(argv) -> None:
-    """Every ``--params-file`` is readable YAML (rcl would only say "Couldn't parse params file")."""
-    argv = list(argv)
-    for i, a in enumerate(argv[:-1]):
-        if a == '--params-file':
-            path = argv[i + 1]
-            try:
-                with open(path) as f:
-                    yaml.safe_load(f)
-            except OSError as exc:
-                raise ValueError(f'cannot read the parameters file {path}: {exc.strerror}') from None
-            except yaml.YAMLError as exc:
-                mark = getattr(exc, 'problem_mark', None)
-                where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark is not None else ''
-                raise ValueError(f'the parameters file {path} is not valid YAML: '
-                                 f"{getattr(exc, 'problem', None) or exc}{where}") from None
+    """Every ``--params-file`` is readable YAML without a repeated key (rcl would only say
+    "Couldn't parse params file", and keeps the last of two equal keys silently)."""
+    for path in params_files(argv):
+        try:
+            with open(path) as f:
+                load_yaml_strict(f.read())
+        except OSError as exc:
+            raise ValueError(f'cannot read the parameters file {path}: {exc.strerror}') from None
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, 'problem_mark', None)
+            where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark is not None else ''
+            raise ValueError(f'the parameters file {path} is not valid YAML: '
+                             f"{getattr(exc, 'problem', None) or exc}{where}") from None
+
+
+def _yaml_value(text: str):
+    try:
+        value = yaml.safe_load(text) if text != '' else ''
+    except yaml.YAMLError:
+        return text
+    if isinstance(value, list) and any(isinstance(v, float) for v in value):
+        value = [float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in value]
+    return value
+
+
+def cli_parameter_overrides(argv, node_name: str | None = None) -> list:
+    """The ``-p name:=value`` (``--param``) of ``argv``'s --ros-args, as rclpy Parameters.
+
+    Passed as a node's ``parameter_overrides`` they beat every parameters file: rcl files ``-p``
+    under ``/**``, which a file's ``/**/<node>`` section beats, so without this a user's ``-p``
+    after ``--params-file`` would be silently lost. ``node:name:=value`` applies to that node only.
+    """
+    from rclpy.parameter import Parameter
+    out = []
+    for flag, item in _ros_args_items(argv):
+        if flag not in ('-p', '--param') or ':=' not in item:
+            continue
+        name, text = item.split(':=', 1)
+        if ':' in name:
+            node, name = name.split(':', 1)
+            if node_name is not None and node != node_name:
+                continue
+        out.append(Parameter(name, value=_yaml_value(text)))
+    return out
+
+
+def _flatten(d: dict, prefix: str = '') -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f'{prefix}{k}'
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + '.'))
+        else:
+            out[key] = v
+    return out
+
+
+def node_specific_keys(argv, node_name: str) -> dict:
+    """{parameter: where} of every key set for ``node_name`` by name: the sections of the
+    parameters files whose last path element is the node's name, and the ``-p`` overrides.
+    (Keys of wildcard sections such as ``/**`` are shared by every node and not listed.)"""
+    keys = {}
+    for path in params_files(argv):
+        try:
+            with open(path) as f:
+                doc = load_yaml_strict(f.read()) or {}
+        except (OSError, yaml.YAMLError):
+            continue  # check_params_files reports it
+        for section, body in (doc.items() if isinstance(doc, dict) else ()):
+            if str(section).rstrip('/').split('/')[-1] == node_name and isinstance(body, dict):
+                for k in _flatten(body.get('ros__parameters') or {}):
+                    keys.setdefault(k, f'{path} [{section}]')
+    for p in cli_parameter_overrides(argv, node_name):
+        keys.setdefault(p.name, f'-p {p.name}')
+    return keys
+
+
+def check_known_parameters(node, argv) -> None:
+    """ValueError naming the first parameter set for ``node`` that it does not declare, with the
+    closest declared name (a typo such as ``learnng_rate`` would otherwise be ignored)."""
+    import difflib
+    declared = list(node.get_parameters_by_prefix('').keys()) + ['use_sim_time']
+    for key, where in node_specific_keys(argv, node.get_name()).items():
+        if key not in declared and not key.startswith('qos_overrides.'):
+            close = difflib.get_close_matches(key, declared, n=1)
+            hint = f'; did you mean {close[0]!r}?' if close else ''
+            raise ValueError(f'unknown parameter {key!r} for node {node.get_name()} (from {where}){hint}')
