@@ -32,10 +32,25 @@ setup(
             'queue_sim = sim_nodes.queue_node:main',
             'linear_feedback_controller = sim_nodes.controller_nodes:linear_feedback_main',
             'queue_controller = sim_nodes.controller_nodes:queue_controller_main',
+            # any registered plant / controller kind (parameters plant / kind): a user's plant
+            'plant_sim = sim_nodes.sim_node:main',
+            'controller = sim_nodes.controller_nodes:main',
             # project commands (also wrapped onto the venv's PATH by scripts/setup.sh)
             'improper-mixer-run = improper_mixer.run:main',
             'improper-mixer-experiment = improper_mixer.experiments:main',
             'improper-mixer-bag = improper_mixer.bag.cli:main',
+        ],
+        # plant modules (each exports PLANT or PLANTS, improper_mixer.plants.PlantSpec), one entry
+        # per plant name and per controller kind they define; a user's package adds its own
+        'improper_mixer.plants': [
+            'cartpole = sim_nodes.cartpole',
+            'linear_feedback = sim_nodes.cartpole',
+            'two_queues = sim_nodes.queues',
+            'queue = sim_nodes.queues',
+            'path_graph = sim_nodes.path_graph',
+            'chain_mdp = sim_nodes.finite_mdps',
+            'nonconcavity_mdp = sim_nodes.finite_mdps',
+            'tabular = sim_nodes.finite_mdps',
         ],
     },
 )

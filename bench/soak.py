@@ -132,11 +132,9 @@ class Soak:
         from improper_mixer.ros_util import LATCHED_QOS
 
         overrides = self.overrides()
-        kind = self.sc.plant['plant']
-        self.start('plant', scenarios.PLANT_EXECUTABLES[kind], overrides)
-        for name, section in self.sc.controllers:
-            self.start(name, scenarios.CONTROLLER_EXECUTABLES[section['kind']], overrides)
-        self.start('mixer', 'mixer', overrides)
+        from improper_mixer.graph_plan import plan_graph
+        for node in plan_graph(self.sc, namespace=self.ns):  # plant, controllers, mixer
+            self.start(node.name, node.executable, overrides)
         self.say(f'{self.sc.name}: plant, {", ".join(self.sc.controller_names)} and mixer started in '
                  f'{self.ns} (ROS_DOMAIN_ID={self.domain}); logs in {self.out / "logs"}')
 

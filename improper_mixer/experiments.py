@@ -5,9 +5,14 @@ batch: one learner per trial, trial t drawing its plant, selection and learner s
 ``(seed, t)``. The seven plant experiments read ``config/<name>.yaml`` through
 :mod:`improper_mixer.scenarios`, exactly as the ROS graph does, so an offline run and a lockstep
 graph run of the same scenario use the same plant, controllers, learner and settings. The two
-finite-MDP experiments (``chain-mdp``, ``nonconcavity``) use :mod:`sim_nodes.finite_mdps` and are
-the only ones where the exact gradient (Algorithm 1, :func:`improper_mixer.exact.value_and_gradient`)
-is available.
+finite-MDP experiments (``chain-mdp``, ``nonconcavity``) have no scenario file: their plants
+(``chain_mdp``, ``nonconcavity_mdp``) come with their own controllers, and a finite MDP
+(:class:`improper_mixer.exact.FiniteMDP`) is the only plant whose exact gradient (Algorithm 1,
+:func:`improper_mixer.exact.value_and_gradient`) is available. Every plant is looked up in
+:mod:`improper_mixer.plants`; its spec adds the plant's own figures (the cartpole's falls table,
+the path graph's delays, ...) to the generic values. ``NAME`` may also be a scenario file
+(``my_plant.yaml``): any registered plant runs, judged on the controllers its final mixture
+keeps (probability > 0.05).
 
 Outputs (``DIR``, default ``results/<name>/``): ``result.json`` (see :func:`run_experiment`),
 ``history.npz`` (every trial's probabilities after every iteration) and PNG figures drawn by
@@ -56,7 +61,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import exact, scenarios
+from . import exact, plants, scenarios
+from .estimators import ESTIMATORS
+from .graph_plan import parse_set
 from .learners import make_learner
 from .plant import noise_stride
 from .rollout import OfflineRunner, rollout
@@ -78,28 +85,32 @@ class ExperimentSpec:
     """What an experiment is and how it is judged.
 
     ``iterations`` is the default number of gradient updates, ``support`` the controllers of
-    pi*'s support (None: computed from the exact best mixture), ``exact_learning_rate`` the step
-    size the exact-gradient learner uses when none is given, ``paper`` the paper's numbers.
+    pi*'s support (None: computed from the exact best mixture, or for a plant without one from
+    the final mixture), ``exact_learning_rate`` the step size the exact-gradient learner uses
+    when none is given, ``paper`` the paper's numbers.
     """
 
     name: str
-    kind: str  # 'cartpole' | 'queues' | 'path' | 'finite'
+    plant: str | None  # a plant without a scenario file (its own controllers); None: config/<name>.yaml
     iterations: int
     support: tuple | None
     description: str
     paper: dict = field(default_factory=dict)
     exact_learning_rate: float | None = None
-    reference: tuple = ()  # extra controllers valued for comparison (not mixed)
-    defaults: dict = field(default_factory=dict)  # learner settings of a finite MDP (no scenario file)
+    # extra controllers valued for comparison (not mixed): {name: controller node parameters}
+    reference: dict = field(default_factory=dict)
+    defaults: dict = field(default_factory=dict)  # learner settings of a plant without a scenario file
 
+
+_LQF = {'lqf': {'kind': 'queue', 'policy': 'lqf'}}
 
 SPECS = {
     'cartpole-asymmetric': ExperimentSpec(
-        'cartpole-asymmetric', 'cartpole', 2000, ('k_opt',),
+        'cartpole-asymmetric', None, 2000, ('k_opt',),
         '{K_opt, K_opt + Delta}: the corner K_opt is optimal (Sec. 6.1, Fig. 3a)',
         {'final_probabilities': [1.0, 0.0], 'note': 'converges to the best controller K_opt'}),
     'cartpole-symmetric': ExperimentSpec(
-        'cartpole-symmetric', 'cartpole', 2000, ('k_minus', 'k_plus'),
+        'cartpole-symmetric', None, 2000, ('k_minus', 'k_plus'),
         '{K_opt - Delta, K_opt + Delta}: a strict mixture stabilises (Sec. 6.1, Fig. 3b, Table 1)',
         {'final_probabilities': [0.53, 0.47],
          'falls_table': {'K_opt + Delta': {'mean_rounds': 403, 'falls': 38},
@@ -108,42 +119,44 @@ SPECS = {
                          'K_opt': {'falls': 0}},
          'note': 'Table 1 orders the rows K_1 = K_opt + Delta, K_2 = K_opt - Delta; Fig. 3b and the text '
                  'call K_1 = K_opt - Delta. Our controllers are [k_minus, k_plus].'},
-        reference=('k_opt',)),
+        reference={'k_opt': {'kind': 'linear_feedback', 'gain_mode': 'lqr'}}),
     'queues-equal': ExperimentSpec(
-        'queues-equal', 'queues', 1000, ('always_q1', 'always_q2'),
+        'queues-equal', None, 1000, ('always_q1', 'always_q2'),
         'two queues, arrivals (0.49, 0.49), experts "always serve queue i" (Sec. 6.2, Fig. 4a, 4c)',
-        {'final_probabilities': [0.5, 0.5], 'always_serve_cost_bound': 44.1}, reference=('lqf',)),
+        {'final_probabilities': [0.5, 0.5], 'always_serve_cost_bound': 44.1}, reference=_LQF),
     'queues-unequal': ExperimentSpec(
-        'queues-unequal', 'queues', 1000, ('always_q1', 'always_q2'),
+        'queues-unequal', None, 1000, ('always_q1', 'always_q2'),
         'two queues, arrivals (0.3, 0.4) (Sec. 6.2, Fig. 4b)',
-        {'note': 'converges to the best (interior) mixture; no number given'}, reference=('lqf',)),
+        {'note': 'converges to the best (interior) mixture; no number given'}, reference=_LQF),
     'queues-lqf': ExperimentSpec(
-        'queues-lqf', 'queues', 6000, ('lqf',),
+        'queues-lqf', None, 6000, ('lqf',),
         'three experts: always q1, always q2, LQF; LQF optimal (Sec. 6.2, Fig. 4d)',
         {'final_probabilities': [0.0, 0.0, 1.0]}),
     'queues-nonstationary': ExperimentSpec(
-        'queues-nonstationary', 'queues', 3000, ('always_q1', 'always_q2'),
+        'queues-nonstationary', None, 3000, ('always_q1', 'always_q2'),
         'arrival rates (0.3,0.6) -> (0.6,0.3) -> (0.49,0.49) during learning (Sec. 6.2, Fig. 5b)',
-        {'note': 'tracks the optimal mixture of each phase'}, reference=('lqf',)),
+        {'note': 'tracks the optimal mixture of each phase'}, reference=_LQF),
     'path-graph': ExperimentSpec(
-        'path-graph', 'path', 2000, ('max_egress',),
+        'path-graph', None, 2000, ('max_egress',),
         '4-link path graph, arrivals 0.495: MW, MER, {1,3}, {2,4}, {1,4}; MER optimal (Sec. 6.2, Fig. 5a, Table 2)',
         {'final_probabilities': [0.0, 1.0, 0.0, 0.0, 0.0],
          'delays': {'max_weight': [22.11, 0.63], 'max_egress': [20.96, 0.65], 'set_13': [80.10, 0.92],
                     'set_24': [80.22, 0.90], 'set_14': [80.13, 0.91]},
          'note': 'Table 2: mean packet delay (time slots) over 200 trials and its standard deviation'}),
     'chain-mdp': ExperimentSpec(
-        'chain-mdp', 'finite', 1000, None,
+        'chain-mdp', 'chain_mdp', 1000, None,
         '10-state chain, K_1 hesitates at s_5, K_2 at s_6; (K_1 + K_2)/2 optimal (Sec. 6.3, Fig. 6)',
         {'final_probabilities': [0.5, 0.5], 'note': "closed forms: see the result's paper_chain_values"},
         exact_learning_rate=10.0),
     'nonconcavity': ExperimentSpec(
-        'nonconcavity', 'finite', 500, None,
+        'nonconcavity', 'nonconcavity_mdp', 500, None,
         'Lemma C.1 MDP: V is non-concave in the mixture; K_2 (corner) optimal (Appendix C)',
         {'values': 'V(K_1) = gamma r/16, V(K_2) = 9 gamma r/16, V((K_1+K_2)/2) = gamma r/4'},
         exact_learning_rate=10.0, defaults={'estimator': 'exact'}),
 }
 EXPERIMENTS = tuple(SPECS)
+#: Default iterations of an experiment named by its scenario file (no entry in SPECS).
+DEFAULT_FILE_ITERATIONS = 100
 
 # Settings a caller may override (CLI flags map onto them).
 _LEARNER_KEYS = ('estimator', 'learning_rate', 'runs', 'rollouts', 'episodes', 'episode_length', 'alpha',
@@ -171,37 +184,25 @@ def _jsonable(x):
 
 
 def _apply_params(scenario, params: dict):
-    """A copy of ``scenario`` with ``{node: {param: value}}`` merged into its sections."""
+    """A copy of ``scenario`` with ``{node: {param: value}}`` merged into its sections (``all``: every one)."""
     if not params:
         return scenario
     s = copy.deepcopy(scenario)
     names = s.controller_names
+    nodes = ['plant', 'mixer', *names, 'all']
     for node, values in params.items():
         if not isinstance(values, dict):
             raise ValueError(f'parameter overrides must map node -> {{parameter: value}}, got {node}: {values!r}')
-        if node == 'plant':
-            s.plant.update(values)
-        elif node == 'mixer':
-            s.mixer.update(values)
-        elif node in names:
-            s.controllers[names.index(node)][1].update(values)
-        else:
-            raise ValueError(f'no node {node!r} in scenario {s.name}; nodes: plant, mixer, {", ".join(names)}')
+        if node not in nodes:
+            raise ValueError(f'no node {node!r} in scenario {s.name}; nodes: {", ".join(nodes)}')
+    for node in sorted(params, key=lambda n: n != 'all'):  # 'all' first: a node's own value wins
+        values = params[node]
+        sections = ([s.plant, s.mixer, *(p for _, p in s.controllers)] if node == 'all' else
+                    [s.plant] if node == 'plant' else [s.mixer] if node == 'mixer' else
+                    [s.controllers[names.index(node)][1]])
+        for section in sections:
+            section.update(values)
     return s
-
-
-def parse_set(items) -> dict:
-    """``['plant.reward=alive', 'k_plus.delta_seed=26']`` -> ``{'plant': {'reward': 'alive'}, ...}``
-    (values parsed as YAML, so numbers and lists work)."""
-    import yaml
-    out: dict = {}
-    for item in items or ():
-        key, sep, value = item.partition('=')
-        node, dot, param = key.partition('.')
-        if not sep or not dot or not node or not param:
-            raise ValueError(f'--set expects NODE.PARAM=VALUE, got {item!r}')
-        out.setdefault(node, {})[param] = yaml.safe_load(value)
-    return out
 
 
 class Experiment:
@@ -221,44 +222,49 @@ class Experiment:
     """
 
     def __init__(self, name: str, params: dict | None = None, **overrides):
-        if name not in SPECS:
-            raise ValueError(f'unknown experiment {name!r}; allowed: {", ".join(EXPERIMENTS)}')
+        name = str(name)
+        if name in SPECS:
+            self.spec = SPECS[name]
+            path = name
+        elif pathlib.Path(name).suffix in ('.yaml', '.yml'):
+            path = name
+            name = pathlib.Path(name).stem
+            self.spec = ExperimentSpec(name, None, DEFAULT_FILE_ITERATIONS, None, f'scenario file {path}')
+        else:
+            raise ValueError(f'unknown experiment {name!r}; allowed: {", ".join(EXPERIMENTS)} '
+                             '(or a scenario .yaml file)')
         self.name = name
-        self.spec = SPECS[name]
         unknown = set(overrides) - set(_LEARNER_KEYS)
         if unknown:
             raise ValueError(f'unknown settings {sorted(unknown)}; allowed: {", ".join(_LEARNER_KEYS)}')
         overrides = {k: v for k, v in overrides.items() if v is not None}
+        if overrides.get('estimator') not in (None, *ESTIMATORS):
+            raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}; got {overrides['estimator']!r}")
         self.scenario = None
-        self.mdp = self.K = None
-        if overrides.get('estimator') == 'exact' and self.spec.kind != 'finite':
-            raise ValueError(f"estimator 'exact' is only available for the finite MDPs (chain-mdp, "
-                             f"nonconcavity), not {name!r}")
-        if overrides.get('estimator') not in (None, 'exact', 'paper', 'two-sided', 'score'):
-            raise ValueError(f"estimator must be one of exact, paper, two-sided, score; got {overrides['estimator']!r}")
-        if self.spec.kind == 'finite' and params:
-            raise ValueError(f'{name} has no scenario file: node parameter overrides do not apply')
-        if self.spec.kind == 'finite':
-            from sim_nodes import finite_mdps
+        if self.spec.plant is not None:  # a plant with its own controllers, no scenario file
+            if params:
+                raise ValueError(f'{name} has no scenario file: node parameter overrides do not apply')
             settings = {k: scenarios.MIXER_DEFAULTS[k] for k in
                         ('estimator', 'learning_rate', 'runs', 'rollouts', 'alpha', 'rescale', 'episodes',
                          'gamma', 'episode_length', 'dwell_ticks', 'seed', 'theta0')}
             settings.update(self.spec.defaults)
-            gamma = float(overrides.get('gamma', settings['gamma']))
-            if name == 'chain-mdp':
-                self.mdp = finite_mdps.chain_mdp(gamma)
-                self.K, self.controllers = finite_mdps.chain_controllers()
-            else:
-                self.mdp = finite_mdps.nonconcavity_mdp(1.0, gamma)
-                self.K, self.controllers = finite_mdps.nonconcavity_controllers()
-            self.plant = self.mdp
-            self.plant_params = {'plant': name}
+            self.plant_spec = plants.plant_spec(self.spec.plant)
+            self.plant_params = {'plant': self.spec.plant, 'gamma': float(overrides.get('gamma', settings['gamma']))}
+            self.plant = self.plant_spec.build(self.plant_params)
+            self.controllers = list(self.plant_spec.default_controllers(self.plant_params))
         else:
-            self.scenario = _apply_params(scenarios.load_scenario(name), params or {})
+            self.scenario = _apply_params(scenarios.load_scenario(path), params or {})
             settings = dict(self.scenario.mixer)
             self.plant_params = dict(self.scenario.plant)
+            self.plant_spec = self.scenario.plant_spec
             self.plant = self.scenario.build_plant()
             self.controllers = self.scenario.build_controllers()
+        # the exact gradient needs the transition model: a finite MDP and tabular controllers
+        self.mdp = self.plant if isinstance(self.plant, exact.FiniteMDP) else None
+        self.K = np.stack([np.asarray(c.K) for c in self.controllers]) if self.mdp is not None else None
+        if overrides.get('estimator') == 'exact' and self.mdp is None:
+            raise ValueError(f"estimator 'exact' is only available for the finite MDPs (chain-mdp, "
+                             f"nonconcavity), not {name!r}")
         if overrides.get('estimator', settings['estimator']) == 'exact' and 'learning_rate' not in overrides:
             settings['learning_rate'] = self.spec.exact_learning_rate
         settings.update(overrides)
@@ -269,12 +275,13 @@ class Experiment:
         self.gamma = float(settings['gamma'])
         self.dwell_ticks = int(settings['dwell_ticks'])
         self.seed = int(settings['seed'])
-        if self.spec.kind == 'finite':
+        if self.mdp is not None:
             self.pi_star, self.v_star = exact.best_mixture(self.mdp, self.K)
             self.support = [m for m in range(self.M) if self.pi_star[m] > 1e-6]
         else:
             self.pi_star, self.v_star = None, None
-            self.support = [self.names.index(n) for n in self.spec.support]
+            # None: judged on the final mixture's controllers (run_experiment)
+            self.support = [self.names.index(n) for n in self.spec.support] if self.spec.support else None
 
     # -- learners -------------------------------------------------------------------------------
     @property
@@ -322,7 +329,7 @@ class Experiment:
         """The learner of trial ``trial`` (streams (seed, trial))."""
         s = self.settings
         theta0 = self._theta0(trial)
-        if self.spec.kind != 'finite' and np.isscalar(theta0):
+        if self.scenario is not None and np.isscalar(theta0):
             # exactly what the ROS mixer builds from the same scenario file
             mixer = dict(s, theta0=theta0, seed=self.seed)
             return scenarios.learner_from_params(self.M, mixer, trial=trial)
@@ -354,26 +361,13 @@ class Experiment:
 
     # -- schedule (non-stationary queues) -------------------------------------------------------
     def phases(self):
-        """[(first global episode, arrival rates)] of the plant's schedule (one entry if stationary)."""
-        if self.spec.kind != 'queues':
-            return [(0, None)]
-        rates = [float(x) for x in self.plant_params.get('arrival_rates', [])]
-        pairs = [rates[i:i + 2] for i in range(0, len(rates), 2)]
-        starts = [0] + [int(e) for e in self.plant_params.get('schedule_episodes', [])]
-        return list(zip(starts, pairs))
+        """[(first global episode, label)] of the plant's schedule (the spec's ``phases``; one entry if stationary)."""
+        return list(self.plant_spec.phases(self.plant_params))
 
     # -- evaluation -----------------------------------------------------------------------------
     def reference_controllers(self):
         """Controllers valued for comparison only (LQF for two queues, K_opt for the cartpole)."""
-        out = []
-        for ref in self.spec.reference:
-            if ref == 'lqf':
-                from sim_nodes.queues import LongestQueueFirst
-                out.append(LongestQueueFirst(name='lqf'))
-            elif ref == 'k_opt':
-                from sim_nodes.cartpole import LinearFeedback, cartpole_gain
-                out.append(LinearFeedback('k_opt', cartpole_gain('lqr')))
-        return out
+        return [scenarios.build_controller(name, params) for name, params in self.spec.reference.items()]
 
     def mc_values(self, mixtures, episodes: int, seed: int, controllers=None, episode_index: int = 0,
                   chunk: int = 200_000):
@@ -406,7 +400,7 @@ class Experiment:
     def values(self, mixtures, episodes: int, seed: int, episode_index: int = 0):
         """Values of mixtures: exact (finite MDPs; se 0) or Monte-Carlo. (mean, se, steps)."""
         mixtures = np.atleast_2d(np.asarray(mixtures, dtype=np.float64))
-        if self.spec.kind == 'finite':
+        if self.mdp is not None:
             v = np.array([exact.value(self.mdp, self.K, probabilities=p) for p in mixtures])
             return v, np.zeros(len(v)), 0
         return self.mc_values(mixtures, episodes, seed, episode_index=episode_index)
@@ -420,49 +414,12 @@ def _value_rows(exp: Experiment, learned, episodes, seed, episode_index=0):
     v, se, steps = exp.values(mixtures, episodes, seed, episode_index)
     rows = {name: {'value': v[m], 'se': se[m]} for m, name in enumerate(exp.names)}
     rows['learned'] = {'value': v[-1], 'se': se[-1], 'probabilities': list(map(float, learned))}
-    refs = exp.reference_controllers() if exp.spec.kind != 'finite' else []
+    refs = exp.reference_controllers()
     for c in refs:
         rv, rse, s2 = exp.mc_values(np.ones((1, 1)), episodes, seed, controllers=[c], episode_index=episode_index)
         rows[f'{c.name} (reference)'] = {'value': rv[0], 'se': rse[0]}
         steps += s2
     return rows, steps
-
-
-def _queue_bounds(exp: Experiment, rates):
-    """The paper's bound on the cost of 'always serve queue i': lambda_j gamma / (1 - gamma)^2."""
-    g = exp.gamma
-    if rates is None or len(rates) != 2:
-        return {}
-    return {'always_q1': rates[1] * g / (1 - g) ** 2, 'always_q2': rates[0] * g / (1 - g) ** 2}
-
-
-def _falls(exp: Experiment, learned, seed, trials=100, horizon=500):
-    from sim_nodes.cartpole import LinearFeedback, cartpole_gain, falls_table, lyapunov_exponent, spectral_radius
-    rows = {c.name: c for c in exp.controllers}
-    rows['K_conv (learned)'] = (list(exp.controllers), np.asarray(learned, dtype=np.float64))
-    if 'k_opt' not in rows:
-        rows['k_opt (reference)'] = LinearFeedback('k_opt', cartpole_gain('lqr'))
-    table = falls_table(rows, trials=trials, horizon=horizon, seed=seed, plant=exp.plant)
-    gains = [c.gain for c in exp.controllers]
-    out = {'trials': trials, 'horizon': horizon, 'rows': {}}
-    for label, row in table.items():
-        out['rows'][label] = {'mean_rounds': row.mean_rounds, 'falls': row.falls}
-    out['spectral_radius'] = {c.name: spectral_radius(c.gain) for c in exp.controllers}
-    out['lyapunov_exponent'] = {c.name: lyapunov_exponent([c.gain], [1.0]) for c in exp.controllers}
-    out['lyapunov_exponent']['K_conv (learned)'] = lyapunov_exponent(gains, np.asarray(learned, dtype=np.float64))
-    out['gains'] = {c.name: c.gain.tolist() for c in exp.controllers}
-    return out
-
-
-def _delays(exp: Experiment, learned, seed, trials=200, horizon=None):
-    """Table 2: mean packet delay (Little's law) of each base controller and of the learned mixture."""
-    from sim_nodes.path_graph import TABLE2_HORIZON, mean_delays
-    rows = {c.name: c for c in exp.controllers}
-    rows['learned'] = (list(exp.controllers), np.asarray(learned, dtype=np.float64))
-    horizon = TABLE2_HORIZON if horizon is None else int(horizon)
-    table = mean_delays(rows, trials=trials, horizon=horizon, seed=seed, plant=exp.plant)
-    return {'trials': trials, 'horizon': horizon,
-            'rows': {k: {'mean': v.mean, 'std': v.std} for k, v in table.items()}}
 
 
 def _grid(exp: Experiment, episodes, seed, points=41, episode_index=0):
@@ -495,22 +452,19 @@ def _figures(exp: Experiment, learned, seed, eval_episodes, grid_points=41, fall
                                       'values': v, 'note': 'mean over trials of the value of each trial\'s '
                                       'final mixture; se = spread over trials / sqrt(trials)'}
     fig['values'] = rows
-    if exp.spec.kind == 'finite':
+    if exp.mdp is not None:
         fig['v_star'] = exp.v_star
         fig['pi_star'] = exp.pi_star
         fig['learned_gap'] = exp.v_star - rows['learned']['value']
-    if exp.spec.kind == 'queues':
-        fig['always_serve_cost_bound'] = _queue_bounds(exp, last_rates)
-        if len(phases) > 1:
-            fig['phases'] = []
-            for start, rates in phases:
-                r, s = _value_rows(exp, learned, eval_episodes, seed, episode_index=start)
-                steps += s
-                fig['phases'].append({'first_episode': start, 'arrival_rates': rates, 'values': r})
-    if exp.spec.kind == 'cartpole':
-        fig['falls_table'] = _falls(exp, learned, seed, falls_trials, falls_horizon)
-    if exp.spec.kind == 'path':
-        fig['delays'] = _delays(exp, learned, seed, **(delay_kw or {}))
+    if len(phases) > 1:
+        fig['phases'] = []
+        for start, rates in phases:
+            r, s = _value_rows(exp, learned, eval_episodes, seed, episode_index=start)
+            steps += s
+            fig['phases'].append({'first_episode': start, 'arrival_rates': rates, 'values': r})
+    # the plant's own figures (its registry entry): falls table, delays, bounds, closed forms
+    fig.update(exp.plant_spec.figures(exp, learned, seed, falls_trials=falls_trials, falls_horizon=falls_horizon,
+                                      delay_kw=delay_kw, values=rows))
     if exp.M == 2 and grid_points:
         if len(phases) > 1:
             fig['value_grid'] = []
@@ -522,29 +476,7 @@ def _figures(exp: Experiment, learned, seed, eval_episodes, grid_points=41, fall
         else:
             fig['value_grid'], s = _grid(exp, eval_episodes, seed, grid_points)
             steps += s
-    if exp.spec.kind == 'finite' and exp.name == 'chain-mdp':
-        from sim_nodes.finite_mdps import chain_value_closed_form, paper_chain_values
-        vb, vm = paper_chain_values(exp.gamma)
-        fig['paper_chain_values'] = {'V_K_i (paper closed form)': vb, 'V_K_mix (paper closed form)': vm,
-                                     'V_K_i (ours, exact)': rows[exp.names[0]]['value'],
-                                     'V_K_mix (ours, closed form)': chain_value_closed_form(0.5, exp.gamma)}
-    if exp.spec.kind == 'finite' and exp.name == 'nonconcavity':
-        fig['nonconcavity_check'] = _nonconcavity_check(exp)
     return fig, steps
-
-
-def _nonconcavity_check(exp: Experiment, eps=0.1):
-    """Lemma C.1: V at two weight vectors and at their midpoint (direct and softmax weights)."""
-    v = lambda p: exact.value(exp.mdp, exp.K, probabilities=np.asarray(p, dtype=float))  # noqa: E731
-    direct = {'V(theta1)': v([1, 0]), 'V(theta2)': v([0, 1]), 'V(midpoint)': v([0.5, 0.5])}
-    direct['chord_minus_midpoint'] = 0.5 * (direct['V(theta1)'] + direct['V(theta2)']) - direct['V(midpoint)']
-    t1 = np.log([1 - eps, eps])
-    t2 = np.log([eps, 1 - eps])
-    vs = lambda th: exact.value(exp.mdp, exp.K, theta=th)  # noqa: E731
-    soft = {'epsilon': eps, 'V(theta1)': vs(t1), 'V(theta2)': vs(t2), 'V(midpoint)': vs(0.5 * (t1 + t2))}
-    soft['chord_minus_midpoint'] = 0.5 * (soft['V(theta1)'] + soft['V(theta2)']) - soft['V(midpoint)']
-    return {'direct': direct, 'softmax': soft,
-            'non_concave': bool(direct['chord_minus_midpoint'] > 0 and soft['chord_minus_midpoint'] > 0)}
 
 
 def evaluate_mixture(name: str, probabilities, seed: int = 0, eval_episodes: int = 2000,
@@ -631,7 +563,9 @@ def run_experiment(name: str, *, trials: int = 20, iterations: int | None = None
     train_time = time.perf_counter() - t_start
     episodes_per_update = learners[0].episodes_per_update if learners else 0
 
-    # the paper's c-bar over the support of pi*
+    # the paper's c-bar over the support of pi* (unknown: the controllers the final mixture keeps)
+    if exp.support is None:
+        exp.support = [m for m, p in enumerate(probs[-1].mean(axis=0)) if p > 0.05] or list(range(exp.M))
     minp = probs[:, :, exp.support].min(axis=2)
     running = np.minimum.accumulate(minp, axis=0)
     c_bar_t = running.mean(axis=1)
@@ -657,7 +591,7 @@ def run_experiment(name: str, *, trials: int = 20, iterations: int | None = None
         **fig,
         'eval_env_steps': eval_steps, 'paper': exp.spec.paper,
     }
-    if exp.spec.kind == 'finite':
+    if exp.mdp is not None:
         # exact value of every trial's mixture after every iteration (Algorithm 1's objective)
         vals = _exact_values(exp, probs)
         result['value_mean'] = vals.mean(axis=1)
@@ -724,7 +658,7 @@ def _plot(exp: Experiment, result, probs, mean_returns, out, switches):
              plotting.plot_learning(out / 'learning.png', its, mean, std, exp.names, result['c_bar_t'],
                                     result['c_bar'], title, switches, optimum)]
     refs = {f'{k}': v['value'] for k, v in result['values'].items() if not k.startswith('learned')}
-    if exp.spec.kind == 'finite':
+    if exp.mdp is not None:
         refs['V*'] = result['v_star']
         files.append(plotting.plot_values(out / 'values.png', its, result['value_mean'], result['value_std'],
                                           refs, f'{exp.name}: exact value of the learned mixture',
@@ -763,12 +697,13 @@ def _parser():
                     'file; nonconcavity: the exact gradient; the exact gradient steps with lr 10). '
                     'Default iterations: '
                     + ', '.join(f'{n} {s.iterations}' for n, s in SPECS.items()) + '.')
-    p.add_argument('name', metavar='NAME', choices=EXPERIMENTS, help='one of: ' + ', '.join(EXPERIMENTS))
+    p.add_argument('name', metavar='NAME', type=_experiment_name,
+                   help='one of: ' + ', '.join(EXPERIMENTS) + ' (or a scenario .yaml file)')
     p.add_argument('--trials', type=int, default=20, help='independent trials (default 20, the paper)')
     p.add_argument('--iterations', type=int, default=None, help='gradient updates per trial')
     p.add_argument('--seed', type=int, default=None, help="the run's seed (default: the scenario's, 0)")
     p.add_argument('--out', default=None, help='output directory (default results/NAME)')
-    p.add_argument('--estimator', choices=('exact', 'paper', 'two-sided', 'score'), default=None,
+    p.add_argument('--estimator', choices=ESTIMATORS, default=None,
                    help='gradient estimator (exact: finite MDPs only)')
     p.add_argument('--learning-rate', type=float, default=None)
     p.add_argument('--runs', type=int, default=None, help='GradEst #runs')
@@ -790,6 +725,13 @@ def _parser():
     p.add_argument('--no-plots', action='store_true', help='do not draw PNGs')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     return p
+
+
+def _experiment_name(text):
+    if text in SPECS or pathlib.Path(text).suffix in ('.yaml', '.yml'):
+        return text
+    raise argparse.ArgumentTypeError(f'invalid choice: {text!r} (choose from {", ".join(EXPERIMENTS)} '
+                                     'or a scenario .yaml file)')
 
 
 def _theta0_arg(s):

@@ -47,7 +47,8 @@ import traceback
 
 import yaml
 
-from . import scenarios
+from . import plants, scenarios
+from .graph_plan import GraphPlan, PlannedNode, coerce_like, namespace_of, parse_set, plan_graph
 
 __all__ = ['main', 'build_plan', 'NodeSpec', 'parse_set', 'topic_table', 'summarize', 'overrides_yaml', 'ros_args']
 
@@ -59,51 +60,8 @@ TERM_GRACE = 5.0         # s between SIGTERM and SIGKILL
 
 
 # -- planning ------------------------------------------------------------------------------------
-class NodeSpec:
-    """One process of the graph: node name, executable and its -p overrides."""
-
-    def __init__(self, name: str, exe: str, role: str, params: dict, kind: str | None = None):
-        self.name = name
-        self.exe = exe
-        self.role = role          # plant | controller | mixer | recorder
-        self.params = params
-        self.kind = kind          # plant kind or controller kind
-
-    def __repr__(self):
-        return f'NodeSpec({self.name!r}, {self.exe!r}, {self.params!r})'
-
-
-def _coerce(value, like):
-    """``value`` with the type of ``like`` where that is a widening (int -> float)."""
-    if isinstance(like, float) and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    if isinstance(like, list) and like and isinstance(like[0], float) and isinstance(value, list):
-        return [float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in value]
-    if isinstance(like, str) and not isinstance(value, str):
-        return str(value) if not isinstance(value, bool) else ('true' if value else 'false')
-    return value
-
-
-def parse_set(items) -> dict:
-    """``['node.param=value', ...]`` -> {node: {param: value}} with YAML-typed values."""
-    out: dict = {}
-    for item in items or []:
-        if '=' not in item or '.' not in item.split('=', 1)[0]:
-            raise ValueError(f'--set takes node.param=value, got {item!r}')
-        key, text = item.split('=', 1)
-        node, param = key.split('.', 1)
-        if not node or not param:
-            raise ValueError(f'--set takes node.param=value, got {item!r}')
-        try:
-            value = yaml.safe_load(text) if text != '' else ''
-        except yaml.YAMLError:
-            value = text
-        out.setdefault(node, {})[param] = value
-    return out
-
-
-def namespace_of(scenario_name: str) -> str:
-    return '/' + scenario_name.replace('-', '_')
+#: One node of the run (the graph plan's :class:`~improper_mixer.graph_plan.PlannedNode`).
+NodeSpec = PlannedNode
 
 
 def topic_table(sc: scenarios.Scenario, namespace: str):
@@ -121,13 +79,11 @@ def topic_table(sc: scenarios.Scenario, namespace: str):
     return rows
 
 
-def build_plan(sc: scenarios.Scenario, args, result_path: str, bag_dir: str | None) -> list:
-    """The NodeSpecs of a run, in start order (recorder, plant, controllers, mixer)."""
-    sets = parse_set(args.set)
+def build_plan(sc: scenarios.Scenario, args, result_path: str, bag_dir: str | None) -> GraphPlan:
+    """The run's graph plan (:func:`~improper_mixer.graph_plan.plan_graph`) with the CLI's overrides,
+    plus the recorder first when recording: recorder, plant, controllers, mixer."""
     names = ['plant', 'mixer', 'recorder', *sc.controller_names]
-    unknown = sorted(set(sets) - set(names) - {'all'})
-    if unknown:
-        raise ValueError(f'--set names unknown nodes {unknown}; nodes of {sc.name}: {", ".join(names)} (or all)')
+    sets = parse_set(args.set, nodes=[*names, 'all'])
     shared = {}
     if args.seed is not None:
         shared['seed'] = int(args.seed)
@@ -138,67 +94,35 @@ def build_plan(sc: scenarios.Scenario, args, result_path: str, bag_dir: str | No
         v = getattr(args, key)
         if v is not None:
             mixer[key] = v
-    mixer = {k: _coerce(v, scenarios.MIXER_DEFAULTS.get(k)) for k, v in mixer.items()}
-
-    def params_for(node, section, extra):
-        p = dict(shared)
-        p.update(extra)
-        for src in (sets.get('all', {}), sets.get(node, {})):
-            for k, v in src.items():
-                p[k] = _coerce(v, section.get(k, scenarios.MIXER_DEFAULTS.get(k) if node == 'mixer' else None))
-        return p
-
-    plan = []
-    kind = sc.plant.get('plant')
-    if kind not in scenarios.PLANT_EXECUTABLES:
-        raise ValueError(f'{sc.path}: plant.plant must be one of {", ".join(scenarios.PLANT_EXECUTABLES)}, got {kind!r}')
-    plan.append(NodeSpec('plant', scenarios.PLANT_EXECUTABLES[kind], 'plant', params_for('plant', sc.plant, {}),
-                         kind=kind))
-    for name, section in sc.controllers:
-        ckind = section.get('kind')
-        if ckind not in scenarios.CONTROLLER_EXECUTABLES:
-            raise ValueError(f'{sc.path}: {name}.kind must be one of {", ".join(scenarios.CONTROLLER_EXECUTABLES)}, '
-                             f'got {ckind!r}')
-        plan.append(NodeSpec(name, scenarios.CONTROLLER_EXECUTABLES[ckind], 'controller',
-                             params_for(name, section, {'use_sim_time': True}), kind=ckind))
     if bag_dir:  # start learning only once the recorder hears the mixer: the bag misses no tick
-        mixer = {**mixer, 'wait_for_observers': 1}
-    plan.append(NodeSpec('mixer', 'mixer', 'mixer', params_for('mixer', sc.mixer, {'use_sim_time': True, **mixer})))
+        mixer['wait_for_observers'] = 1
+    mixer = {k: coerce_like(v, scenarios.MIXER_DEFAULTS.get(k)) for k, v in mixer.items()}
+    plan = plan_graph(sc, namespace=namespace_of(sc.name), shared=shared, node_params={'mixer': mixer},
+                      sets=sets)
     if bag_dir:  # the recorder starts first; its record of the run holds every node's effective parameters
-        rows = topic_table(sc, namespace_of(sc.name))
+        rows = topic_table(sc, plan.namespace)
         sections = {'plant': sc.plant, 'mixer': sc.mixer, **dict(sc.controllers)}
-        effective = {spec.name: {**sections.get(spec.name, {}), **spec.params} for spec in plan}
+        effective = {n.name: {**sections.get(n.name, {}), **n.params} for n in plan}
         run_params = {'scenario': sc.name, 'scenario_file': str(sc.path), 'plant': effective['plant'],
                       'mixer': effective['mixer'], 'controllers': {n: effective[n] for n in sc.controller_names},
                       'overrides': sets, 'cli': {k: v for k, v in vars(args).items() if k != 'set'}}
-        plan.insert(0, NodeSpec('recorder', 'recorder', 'recorder', params_for('recorder', {}, {
-            'use_sim_time': True, 'bag': bag_dir, 'topics': [t for t, _ in rows],
-            'types': [ty for _, ty in rows], 'run_parameters': json.dumps(run_params, default=str)})))
+        recorder = {**shared, 'use_sim_time': True, 'bag': bag_dir, 'topics': [t for t, _ in rows],
+                    'types': [ty for _, ty in rows], 'run_parameters': json.dumps(run_params, default=str)}
+        for src in (sets.get('all', {}), sets.get('recorder', {})):
+            recorder.update(src)
+        plan.nodes.insert(0, PlannedNode('recorder', 'recorder', 'recorder', recorder))
     return plan
 
 
 def overrides_yaml(plan, namespace: str) -> str:
-    """The run's overrides as a parameters file, one section per node under its full name.
-
-    Why a file and not ``-p``: rcl files ``-p`` values under ``/**``, which any node-specific
-    section of the scenario file (``/**/mixer``) beats, so ``-p runs:=2`` would be silently
-    ignored for a key the scenario sets. A second ``--params-file`` whose sections name the node
-    fully (``/<ns>/mixer``) comes later in the merged parameter list and wins.
-    """
-    doc = {}
-    for spec in plan:
-        params = {k: v for k, v in spec.params.items() if not (isinstance(v, (list, tuple)) and not v)}
-        if params:
-            doc[f'{namespace}/{spec.name}'] = {'ros__parameters': params}
-    return yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=1 << 16)
+    """The run's overrides as a parameters file (see :meth:`GraphPlan.overrides_yaml`)."""
+    nodes = list(plan)
+    return GraphPlan(None, namespace, nodes).overrides_yaml()
 
 
 def ros_args(spec: NodeSpec, sc: scenarios.Scenario, namespace: str, overrides_file=None) -> list:
     """``--ros-args --params-file <scenario> [--params-file <overrides>] -r __ns:=... -r __node:=...``"""
-    args = ['--ros-args', '--params-file', str(sc.path)]
-    if overrides_file is not None:
-        args += ['--params-file', str(overrides_file)]
-    return args + ['-r', f'__ns:={namespace}', '-r', f'__node:={spec.name}']
+    return GraphPlan(sc, namespace, [spec]).ros_args(spec, overrides_file)
 
 
 def executable_dir() -> pathlib.Path:
@@ -263,9 +187,10 @@ class _Stop(Exception):
 class ProcessGraph:
     """Starts, watches and stops the graph's processes (by PID / process group only)."""
 
-    def __init__(self, sc, plan, namespace, out: pathlib.Path, env, timeout: float, quiet: bool = False):
+    def __init__(self, sc, plan: GraphPlan, namespace, out: pathlib.Path, env, timeout: float, quiet: bool = False):
         self.sc = sc
         self.plan = plan
+        self.nodes = list(plan)
         self.namespace = namespace
         self.out = out
         self.logs = out / 'logs'
@@ -292,7 +217,7 @@ class ProcessGraph:
         exe = self.exe_dir / spec.exe
         if not exe.exists():
             raise FileNotFoundError(f'{exe} is missing: run scripts/setup.sh (colcon build) first')
-        cmd = [str(exe), *ros_args(spec, self.sc, self.namespace, self.overrides_file)]
+        cmd = [str(exe), *self.plan.ros_args(spec, self.overrides_file)]
         log = open(self.logs / f'{spec.name}.log', 'w')
         log.write('$ ' + ' '.join(cmd) + '\n')
         log.flush()
@@ -380,7 +305,7 @@ class ProcessGraph:
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         self.logs.mkdir(parents=True, exist_ok=True)
         self.overrides_file = self.out / 'overrides.yaml'
-        self.overrides_file.write_text(overrides_yaml(self.plan, self.namespace))
+        self.overrides_file.write_text(self.plan.overrides_yaml())
         mixer_rc = None
         names = [s.name for s in self.plan]
         try:
@@ -465,11 +390,8 @@ def run_single(sc, plan, namespace, out: pathlib.Path, env, timeout: float, quie
     from rclpy.executors import ExternalShutdownException
     from rclpy.parameter import Parameter
 
-    from sim_nodes.controller_nodes import ControllerNode
-    from sim_nodes.node_common import make_executor
-    from sim_nodes.sim_node import SimNode
-
     from .mixer_node import MixerNode
+    from .ros_util import make_executor
 
     def overrides(spec):
         return [Parameter(k, value=v) for k, v in spec.params.items()
@@ -483,10 +405,12 @@ def run_single(sc, plan, namespace, out: pathlib.Path, env, timeout: float, quie
     try:
         for spec in plan:
             kw = dict(namespace=namespace, parameter_overrides=overrides(spec))
-            if spec.role == 'plant':
-                nodes.append(SimNode('plant', default_plant=spec.kind, **kw))
+            if spec.role == 'plant':  # the registry names the node class the executable runs
+                cls = plants.import_object(sc.plant_spec.node_class)
+                nodes.append(cls('plant', default_plant=spec.kind, **kw))
             elif spec.role == 'controller':
-                nodes.append(ControllerNode(spec.name, kind=spec.kind, **kw))
+                cls = plants.import_object(sc.controller_kind(spec.name).node_class)
+                nodes.append(cls(spec.name, kind=spec.kind, **kw))
             elif spec.role == 'recorder':
                 try:
                     from .bag import recorder as recorder_mod
@@ -594,7 +518,7 @@ def main(argv=None) -> int:
         if importlib.util.find_spec('improper_mixer.bag.recorder') is None:
             print('[improper-mixer-run] warning: the recorder (improper_mixer.bag.recorder) is not installed; '
                   'running without a bag', flush=True)
-            plan = [s for s in plan if s.role != 'recorder']
+            plan.nodes = [s for s in plan if s.role != 'recorder']
             bag_dir = None
     out.mkdir(parents=True, exist_ok=True)
     if mixer_result_path.exists():
@@ -634,10 +558,10 @@ def main(argv=None) -> int:
             # the experiment's own figures for the learned mixture (falls table, delays, values),
             # computed offline with the run's episode length and discount
             try:
-                from .experiments import evaluate_mixture
+                from .experiments import SPECS, evaluate_mixture
                 mixer_params = {**sc.mixer, **next(p.params for p in plan if p.role == 'mixer')}
                 result['figures'] = evaluate_mixture(
-                    sc.name, result['final_probabilities'], int(result['seed'] or 0),
+                    sc.name if sc.name in SPECS else str(sc.path), result['final_probabilities'], int(result['seed'] or 0),
                     episode_length=int(mixer_params['episode_length']), gamma=float(mixer_params['gamma']))
             except Exception as exc:  # noqa: BLE001 - the run itself succeeded; say why there are no figures
                 result['figures'] = {'error': f'{type(exc).__name__}: {exc}'}

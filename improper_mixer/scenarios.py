@@ -5,7 +5,9 @@ per node) with one section for the simulator node ``plant``, one per base contro
 named after the controller, its ``kind`` says which executable runs it) and one for ``mixer``.
 The orchestrator hands the file to every process with ``--params-file``; the offline experiment
 builds the same plant, controllers and learner from the same sections, so both paths run the same
-numbers. Nothing here imports rclpy.
+numbers. The plant and the controller kinds are looked up in :mod:`improper_mixer.plants` (a
+scenario of a user's plant names its module with ``plant_module`` in the ``/**`` section).
+Nothing here imports rclpy.
 """
 from __future__ import annotations
 
@@ -15,19 +17,17 @@ from dataclasses import dataclass, field
 
 import yaml
 
+from . import plants
 from .config import MIXER_DEFAULTS, learner_settings
 
 __all__ = ['SCENARIOS', 'CONFIG_DIR', 'Scenario', 'load_scenario', 'build_plant', 'build_controller',
-           'CONTROLLER_EXECUTABLES', 'MIXER_DEFAULTS', 'learner_from_params']
+           'MIXER_DEFAULTS', 'learner_from_params']
 
 CONFIG_DIR = pathlib.Path(__file__).resolve().parents[1] / 'config'
 
 SCENARIOS = ('cartpole-symmetric', 'cartpole-asymmetric', 'queues-equal', 'queues-unequal',
              'queues-lqf', 'queues-nonstationary', 'path-graph')
 
-# Which installed executable runs a controller of each kind.
-CONTROLLER_EXECUTABLES = {'linear_feedback': 'linear_feedback_controller', 'queue': 'queue_controller'}
-PLANT_EXECUTABLES = {'cartpole': 'cartpole_sim', 'two_queues': 'queue_sim', 'path_graph': 'queue_sim'}
 
 @dataclass
 class Scenario:
@@ -43,6 +43,16 @@ class Scenario:
     @property
     def controller_names(self):
         return [n for n, _ in self.controllers]
+
+    @property
+    def plant_spec(self):
+        """The registry entry (:class:`improper_mixer.plants.PlantSpec`) of this scenario's plant."""
+        return plants.plant_spec(self.plant.get('plant'), self.plant.get('plant_module'))
+
+    def controller_kind(self, name: str):
+        """The registry entry (:class:`improper_mixer.plants.ControllerKind`) of controller ``name``."""
+        params = dict(self.controllers)[name]
+        return plants.controller_kind(params.get('kind'), params.get('plant_module'))
 
     def build_plant(self):
         return build_plant(self.plant)
@@ -106,58 +116,23 @@ def load_scenario(name_or_path) -> Scenario:
 
 
 def build_plant(params: dict):
-    """The numpy plant model for a ``plant`` node's parameters."""
+    """The numpy plant model for a ``plant`` node's parameters (``plant`` names the registered plant,
+    ``plant_module`` optionally the module that defines it; the rest are the model's own)."""
     kind = params.get('plant')
-    if kind == 'cartpole':
-        from sim_nodes.cartpole import CartPole
-        kw = {k: params[k] for k in ('force_mag', 'reward', 'cost_scale') if k in params}
-        return CartPole(**kw)
-    if kind == 'two_queues':
-        from sim_nodes.queues import TwoQueues
-        rates = [float(x) for x in params.get('arrival_rates', [0.49, 0.49])]
-        if len(rates) % 2:
-            raise ValueError(f'plant.arrival_rates must hold pairs (lambda_1, lambda_2), got {rates}')
-        schedule = [rates[i:i + 2] for i in range(0, len(rates), 2)]
-        switches = [int(e) for e in params.get('schedule_episodes', [])]
-        if len(switches) != len(schedule) - 1:
-            raise ValueError(f'plant.schedule_episodes needs {len(schedule) - 1} switch points for '
-                             f'{len(schedule)} rate pairs, got {switches}')
-        return TwoQueues(arrival_rates=schedule, schedule_episodes=switches,
-                         buffer=int(params.get('buffer', 500)))
-    if kind == 'path_graph':
-        from sim_nodes.path_graph import PathGraph
-        return PathGraph(n_links=int(params.get('n_links', 4)),
-                         arrival_rates=[float(x) for x in params.get('arrival_rates', [0.495])],
-                         buffer=int(params.get('buffer', 500)))
-    raise ValueError(f"plant.plant must be one of cartpole, two_queues, path_graph; got {kind!r}")
+    try:
+        spec = plants.plant_spec(kind, params.get('plant_module'))
+    except ValueError as exc:
+        raise ValueError(f'plant.plant: {exc}') from None
+    return spec.build(params)
 
 
 def build_controller(name: str, params: dict):
-    """A base controller object from its node's parameters."""
-    kind = params.get('kind')
-    if kind == 'linear_feedback':
-        from sim_nodes.cartpole import LinearFeedback, cartpole_gain
-        gain = cartpole_gain(params.get('gain_mode', 'lqr'), gain=params.get('gain'),
-                             delta_seed=params.get('delta_seed'), delta_scale=params.get('delta_scale'),
-                             delta=params.get('delta', 'symmetric'))
-        return LinearFeedback(name, gain)
-    if kind == 'queue':
-        from sim_nodes import path_graph, queues
-        policy = params.get('policy')
-        if policy == 'always':
-            return queues.AlwaysServe(int(params.get('queue', 1)), name=name)
-        if policy == 'lqf':
-            return queues.LongestQueueFirst(name=name)
-        n_links = int(params.get('n_links', 4))
-        if policy == 'max_weight':
-            return path_graph.MaxWeight(n_links, name=name)
-        if policy == 'max_egress':
-            return path_graph.MaxEgressRate(n_links, name=name)
-        if policy == 'fixed_set':
-            return path_graph.FixedSet([int(x) for x in params.get('set', [])], n_links, name=name)
-        raise ValueError(f'{name}.policy must be one of always, lqf, max_weight, max_egress, '
-                         f'fixed_set; got {policy!r}')
-    raise ValueError(f'{name}.kind must be one of {", ".join(CONTROLLER_EXECUTABLES)}; got {kind!r}')
+    """A base controller object from its node's parameters (``kind`` names the registered kind)."""
+    try:
+        kind = plants.controller_kind(params.get('kind'), params.get('plant_module'))
+    except ValueError as exc:
+        raise ValueError(f'{name}.kind: {exc}') from None
+    return kind.build(name, params)
 
 
 def learner_from_params(n_controllers: int, mixer: dict, trial: int = 0):

@@ -1,10 +1,10 @@
 """The one helper behind every ``launch/<scenario>.launch.py`` (for a full ROS 2 install).
 
 ``ros2 launch improper_mixer queues-lqf.launch.py [iterations:=20] [seed:=0] [result_path:=...]``
-starts the same graph as ``improper-mixer-run queues-lqf --no-bag``: the simulator ``plant``, one
-process per base controller and the ``mixer``, each a launch_ros ``Node`` with the scenario's
-parameters file, namespace ``/<scenario_with_underscores>`` and node name, and
-``use_sim_time: true`` for all but the plant. Unlike the orchestrator it neither records a bag
+starts the same graph as ``improper-mixer-run queues-lqf --no-bag`` (the same graph plan,
+:mod:`improper_mixer.graph_plan`): the simulator ``plant``, one process per base controller and
+the ``mixer``, each a launch_ros ``Node`` with the scenario's parameters file, namespace
+``/<scenario_with_underscores>`` and node name, and ``use_sim_time: true`` for all but the plant. Unlike the orchestrator it neither records a bag
 nor stops the graph when the mixer is done (Ctrl-C does).
 
 :func:`node_specs` is plain Python (no launch imports) so tests can check it here, where launch
@@ -36,19 +36,11 @@ def _config_path(scenario: str, config_dir=None) -> str:
 
 
 def node_specs(scenario: str, config_dir=None) -> list:
-    """[{name, executable, namespace, params_file, use_sim_time}] in start order."""
+    """[{name, executable, namespace, params_file, use_sim_time}] in start order: the scenario's
+    graph plan (:func:`improper_mixer.graph_plan.plan_graph`), as improper-mixer-run starts it."""
     from improper_mixer import scenarios
-    path = _config_path(scenario, config_dir)
-    sc = scenarios.load_scenario(path)
-    ns = scenario.replace('-', '_')
-    specs = [{'name': 'plant', 'executable': scenarios.PLANT_EXECUTABLES[sc.plant['plant']],
-              'namespace': ns, 'params_file': path, 'use_sim_time': False}]
-    for name, params in sc.controllers:
-        specs.append({'name': name, 'executable': scenarios.CONTROLLER_EXECUTABLES[params['kind']],
-                      'namespace': ns, 'params_file': path, 'use_sim_time': True})
-    specs.append({'name': 'mixer', 'executable': 'mixer', 'namespace': ns, 'params_file': path,
-                  'use_sim_time': True})
-    return specs
+    from improper_mixer.graph_plan import plan_graph
+    return plan_graph(scenarios.load_scenario(_config_path(scenario, config_dir))).launch_nodes()
 
 
 def generate(scenario: str):

@@ -82,7 +82,8 @@ __all__ = ['CartPole', 'LinearFeedback', 'linearization', 'lqr_gain', 'delta_mat
            'closed_loop', 'spectral_radius', 'lyapunov_exponent', 'falls_table', 'FallsRow',
            'GAIN_MODES', 'DELTA_STD', 'SYMMETRIC_DELTA_SEED', 'SYMMETRIC_DELTA_SCALE',
            'ASYMMETRIC_DELTA_SEED', 'ASYMMETRIC_DELTA_SCALE', 'DEFAULT_COST_SCALE',
-           'RECOMMENDED_EPISODE_LENGTH', 'RECOMMENDED_GAMMA']
+           'RECOMMENDED_EPISODE_LENGTH', 'RECOMMENDED_GAMMA', 'PLANT', 'build_plant', 'build_controller',
+           'falls_figures']
 
 # gymnasium CartPole-v1 constants
 GRAVITY = 9.8
@@ -537,3 +538,72 @@ def falls_table(rows, trials: int = 100, horizon: int = 500, seed: int = 0, plan
         batch = rollout(plant, ctrls, np.broadcast_to(p, (trials, len(p))), horizon, 1.0, noise, unif)
         out[label] = FallsRow(float(batch.lengths.mean()), int(batch.terminated.sum()), trials, horizon)
     return out
+
+
+# -- the plant's registry entry (improper_mixer.plants) --------------------------------------------
+def build_plant(params: dict) -> CartPole:
+    """The model for a ``plant`` node's parameters: ``force_mag``, ``reward``, ``cost_scale``."""
+    kw = {k: params[k] for k in ('force_mag', 'reward', 'cost_scale') if k in params}
+    return CartPole(**kw)
+
+
+def build_controller(name: str, params: dict) -> LinearFeedback:
+    """A ``linear_feedback`` controller node's gain: ``gain_mode`` (lqr | lqr_plus_delta |
+    lqr_minus_delta | given), ``gain`` (given), ``delta`` (symmetric | asymmetric preset),
+    ``delta_seed``, ``delta_scale``."""
+    gain = cartpole_gain(params.get('gain_mode', 'lqr'), gain=params.get('gain'),
+                         delta_seed=params.get('delta_seed'), delta_scale=params.get('delta_scale'),
+                         delta=params.get('delta', 'symmetric'))
+    return LinearFeedback(name, gain)
+
+
+def falls_figures(experiment, probabilities, seed, *, falls_trials: int = 100, falls_horizon: int = 500,
+                  **options) -> dict:
+    """Table 1 for a mixture of the experiment's gains: falls and mean rounds of every base
+    controller, of the mixture (``K_conv (learned)``) and of K_opt, plus the spectral radius and
+    the Lyapunov exponent of each closed loop."""
+    controllers = list(experiment.controllers)
+    learned = np.asarray(probabilities, dtype=np.float64)
+    rows = {c.name: c for c in controllers}
+    rows['K_conv (learned)'] = (controllers, learned)
+    if 'k_opt' not in rows:
+        rows['k_opt (reference)'] = LinearFeedback('k_opt', cartpole_gain('lqr'))
+    table = falls_table(rows, trials=falls_trials, horizon=falls_horizon, seed=seed, plant=experiment.plant)
+    gains = [c.gain for c in controllers]
+    out = {'trials': falls_trials, 'horizon': falls_horizon, 'rows': {}}
+    for label, row in table.items():
+        out['rows'][label] = {'mean_rounds': row.mean_rounds, 'falls': row.falls}
+    out['spectral_radius'] = {c.name: spectral_radius(c.gain) for c in controllers}
+    out['lyapunov_exponent'] = {c.name: lyapunov_exponent([c.gain], [1.0]) for c in controllers}
+    out['lyapunov_exponent']['K_conv (learned)'] = lyapunov_exponent(gains, learned)
+    out['gains'] = {c.name: c.gain.tolist() for c in controllers}
+    return {'falls_table': out}
+
+
+def _sample_states(rng, n, plant):
+    """States around upright, within the termination bounds (x, theta) and typical rates."""
+    scale = np.array([X_THRESHOLD, 1.0, THETA_THRESHOLD, 1.0])
+    return rng.uniform(-1.0, 1.0, size=(n, 4)) * scale
+
+
+def _example_controllers():
+    return [build_controller('k_minus', {'gain_mode': 'lqr_minus_delta'}),
+            build_controller('k_given', {'gain_mode': 'given', 'gain': [0.3, -1.7, 25.1, 4.9]})]
+
+
+def _plant_entry():
+    from improper_mixer.plants import ControllerKind, PlantSpec
+    linear_feedback = ControllerKind(
+        'linear_feedback', build_controller, 'linear_feedback_controller', 'geometry_msgs/msg/WrenchStamped',
+        interleaved_state=True, state_dim=lambda params: 4,
+        defaults={'gain_mode': 'lqr', 'delta': 'symmetric'}, examples=_example_controllers,
+        node_class='sim_nodes.controller_nodes:ControllerNode')
+    return PlantSpec('cartpole', build_plant, TAU, 'cartpole_sim', 'geometry_msgs/msg/WrenchStamped',
+                     (linear_feedback,), interleaved_state=True,
+                     joint_names=lambda n: ['cart', 'pole'], figures=falls_figures,
+                     sample_states=_sample_states, node_class='sim_nodes.sim_node:SimNode')
+
+
+#: This plant's entry in :mod:`improper_mixer.plants` (state: JointState name=[cart, pole],
+#: position=[x, theta], velocity=[x_dot, theta_dot]; command: WrenchStamped force.x in N).
+PLANT = _plant_entry()

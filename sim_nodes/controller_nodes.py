@@ -1,6 +1,8 @@
 """Base-controller nodes: one process per controller, the node named after the controller.
 
-Each node subscribes ``state_topic`` (default ``plant/state``, relative: the scenario's namespace),
+The kinds and how each builds its controller are the plants' registry entries
+(:class:`improper_mixer.plants.ControllerKind`); this node is the same for all of them. Each node
+subscribes ``state_topic`` (default ``plant/state``, relative: the scenario's namespace),
 computes ``controller.act(state[None])`` with the same numpy object the offline batch uses (so the
 action is bit-identical), and publishes it on ``~/command`` with header.stamp copied from the
 state it answers.
@@ -22,39 +24,39 @@ import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from improper_mixer import scenarios
+from improper_mixer import plants
 
-from .node_common import (CONTROLLER_COMMAND_TYPES, STREAM_QOS, StateCodec, command_codec, declare_defaults,
-                          parameters_dict, parse_joint_state, run_node)
+from .node_common import (STREAM_QOS, StateCodec, command_codec, declare_defaults, parameters_dict,
+                          parse_joint_state, run_node)
 
-__all__ = ['ControllerNode', 'linear_feedback_main', 'queue_controller_main', 'CONTROLLER_DEFAULTS']
-
-CONTROLLER_DEFAULTS = {
-    'linear_feedback': {'kind': 'linear_feedback', 'gain_mode': 'lqr', 'delta': 'symmetric',
-                        'state_topic': 'plant/state'},
-    'queue': {'kind': 'queue', 'policy': 'always', 'queue': 1, 'n_links': 4, 'state_topic': 'plant/state'},
-}
+__all__ = ['ControllerNode', 'linear_feedback_main', 'queue_controller_main', 'main']
 
 
 class ControllerNode(Node):
     """A base controller behind the protocol: state in, stamped command out."""
 
-    def __init__(self, node_name: str, *, kind: str, **kwargs):
+    def __init__(self, node_name: str, *, kind: str | None = None, **kwargs):
         kwargs.setdefault('allow_undeclared_parameters', True)
         kwargs.setdefault('automatically_declare_parameters_from_overrides', True)
         super().__init__(node_name, **kwargs)
-        declare_defaults(self, CONTROLLER_DEFAULTS[kind])
+        if kind is None:  # the generic executable: the kind is the node's parameter
+            if not self.has_parameter('kind'):
+                raise ValueError(f'node {self.get_name()} needs the parameter kind (a registered controller kind)')
+            kind = str(self.get_parameter('kind').value)
+        module = self.get_parameter('plant_module').value if self.has_parameter('plant_module') else None
+        self.spec = plants.controller_kind(kind, module or None)
+        declare_defaults(self, self.spec.node_defaults())
         params = parameters_dict(self)
         if params.get('kind', kind) != kind:
             raise ValueError(f"node {self.get_name()} runs kind {kind!r} but its parameter kind is {params['kind']!r}")
         params['kind'] = kind
         self.kind = kind
-        self.controller = scenarios.build_controller(self.get_name(), params)
-        # The cartpole state has 4 entries; a queue controller takes whatever number of queues the
-        # plant publishes (sized on the first state, re-sized if it changes).
-        self.state_dim = 4 if kind == 'linear_feedback' else int(params.get('n_links', 2))
+        self.controller = self.spec.build(self.get_name(), params)
+        # The state size the kind expects; a resizable kind (the queues) takes whatever number of
+        # entries the plant publishes (sized on the first state, re-sized if it changes).
+        self.state_dim = int(self.spec.state_dim(params))
         self._resize(self.state_dim)
-        self.command_type = CONTROLLER_COMMAND_TYPES[kind]
+        self.command_type = self.spec.command_type
         msg_class = command_codec(self.command_type, 1).msg_class
         self.malformed = 0
         self.answered = 0
@@ -66,14 +68,14 @@ class ControllerNode(Node):
 
     def _resize(self, state_dim: int) -> None:
         self.state_dim = int(state_dim)
-        self.codec = StateCodec.for_controller_kind(self.kind, self.state_dim)
+        self.codec = StateCodec.for_controller(self.spec, self.state_dim)
         self._state = np.zeros((1, self.state_dim))
         self.cmd = None  # built from the first action (its size names the queues)
 
     def _on_state(self, buf) -> None:
         # serialized in, serialized out (node_common): the stamp's 8 bytes are copied as they came
         stamp, position, velocity, _ = parse_joint_state(buf)
-        if self.kind == 'queue' and len(position) != self.state_dim and len(position) > 0:
+        if self.spec.resizable and len(position) != self.state_dim and len(position) > 0:
             self._resize(len(position))
         if not self.codec.decode(position, velocity, self._state):
             self.malformed += 1
@@ -96,5 +98,10 @@ def queue_controller_main(args=None) -> int:
     return run_node(lambda: ControllerNode('queue_controller', kind='queue'), args)
 
 
+def main(args=None) -> int:
+    """``ros2 run improper_mixer controller``: any registered kind, named by the parameter ``kind``."""
+    return run_node(lambda: ControllerNode('controller'), args)
+
+
 if __name__ == '__main__':
-    raise SystemExit(queue_controller_main())
+    raise SystemExit(main())

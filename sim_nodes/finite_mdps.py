@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from improper_mixer import exact
 from improper_mixer.exact import FiniteMDP, TabularController
 
 __all__ = ['chain_mdp', 'chain_controllers', 'chain_value_closed_form', 'paper_chain_values',
-           'nonconcavity_mdp', 'nonconcavity_controllers']
+           'nonconcavity_mdp', 'nonconcavity_controllers', 'nonconcavity_check', 'PLANTS']
 
 LEFT, RIGHT = 0, 1
 
@@ -100,3 +101,56 @@ def nonconcavity_controllers():
     K2 = np.array([[3 / 4, 1 / 4, 0], [1 / 4, 3 / 4, 0], [0, 0, 1], [0, 0, 1], [0, 0, 1]])
     K = np.stack([K1, K2])
     return K, [TabularController('K1', K1), TabularController('K2', K2)]
+
+
+def nonconcavity_check(mdp: FiniteMDP, K, eps: float = 0.1) -> dict:
+    """Lemma C.1: V at two weight vectors and at their midpoint (direct and softmax weights)."""
+    v = lambda p: exact.value(mdp, K, probabilities=np.asarray(p, dtype=float))  # noqa: E731
+    direct = {'V(theta1)': v([1, 0]), 'V(theta2)': v([0, 1]), 'V(midpoint)': v([0.5, 0.5])}
+    direct['chord_minus_midpoint'] = 0.5 * (direct['V(theta1)'] + direct['V(theta2)']) - direct['V(midpoint)']
+    t1 = np.log([1 - eps, eps])
+    t2 = np.log([eps, 1 - eps])
+    vs = lambda th: exact.value(mdp, K, theta=th)  # noqa: E731
+    soft = {'epsilon': eps, 'V(theta1)': vs(t1), 'V(theta2)': vs(t2), 'V(midpoint)': vs(0.5 * (t1 + t2))}
+    soft['chord_minus_midpoint'] = 0.5 * (soft['V(theta1)'] + soft['V(theta2)']) - soft['V(midpoint)']
+    return {'direct': direct, 'softmax': soft,
+            'non_concave': bool(direct['chord_minus_midpoint'] > 0 and soft['chord_minus_midpoint'] > 0)}
+
+
+# -- the plants' registry entries (improper_mixer.plants): offline only, no simulator node ---------
+def _gamma(params) -> float:
+    return float(params.get('gamma', 0.9))
+
+
+def _chain_figures(experiment, probabilities, seed, *, values=None, **options) -> dict:
+    """The paper's closed forms of the chain's values next to ours (Sec. 6)."""
+    vb, vm = paper_chain_values(experiment.gamma)
+    ours = values[experiment.names[0]]['value'] if values else None
+    return {'paper_chain_values': {'V_K_i (paper closed form)': vb, 'V_K_mix (paper closed form)': vm,
+                                   'V_K_i (ours, exact)': ours,
+                                   'V_K_mix (ours, closed form)': chain_value_closed_form(0.5, experiment.gamma)}}
+
+
+def _nonconcavity_figures(experiment, probabilities, seed, **options) -> dict:
+    return {'nonconcavity_check': nonconcavity_check(experiment.plant, experiment.K)}
+
+
+def _sample_states(rng, n, plant):
+    return rng.integers(0, plant.n_states, size=(n, 1)).astype(np.float64)
+
+
+def _plants():
+    from improper_mixer.plants import ControllerKind, PlantSpec
+    tabular = ControllerKind('tabular', lambda name, params: TabularController(name, np.asarray(params['K'])),
+                             None, None, examples=lambda: chain_controllers()[1] + nonconcavity_controllers()[1])
+    chain = PlantSpec('chain_mdp', lambda params: chain_mdp(_gamma(params)), 1.0, None, None, (tabular,),
+                      figures=_chain_figures, sample_states=_sample_states,
+                      default_controllers=lambda params: chain_controllers()[1])
+    nonconcave = PlantSpec('nonconcavity_mdp', lambda params: nonconcavity_mdp(1.0, _gamma(params)), 1.0, None, None,
+                           (tabular,), figures=_nonconcavity_figures, sample_states=_sample_states,
+                           default_controllers=lambda params: nonconcavity_controllers()[1])
+    return chain, nonconcave
+
+
+#: The chain MDP and the non-concavity MDP in :mod:`improper_mixer.plants` (offline only).
+PLANTS = _plants()

@@ -3,15 +3,17 @@
 The numpy models (``sim_nodes/cartpole.py``, ``queues.py``, ``path_graph.py``) know nothing about
 ROS; this module maps their state and action rows to the messages of the lockstep protocol
 (docs/design.md) and back, without changing a single bit (every value travels as a float64).
+Which layout and which command type a plant uses is its registry entry's
+(:class:`improper_mixer.plants.PlantSpec`); the codecs here only know message types.
 
 State messages (``sensor_msgs/msg/JointState``)
-    cartpole: name=[cart, pole], position=[x, theta], velocity=[x_dot, theta_dot]. The model's
-    state row is [x, x_dot, theta, theta_dot] (gymnasium's order), i.e. joint-interleaved
-    (position, velocity) pairs, so decoding a message with velocities interleaves them back.
-    queues / path graph: name=[queue_1..queue_n], position=lengths, no velocity.
+    interleaved (the cartpole: name=[cart, pole], position=[x, theta], velocity=[x_dot,
+    theta_dot]): the state row is joint-interleaved (position, velocity) pairs, so decoding a
+    message with velocities interleaves them back. Otherwise (the queues: name=[queue_1..],
+    position=lengths) the row is the position array, no velocity.
 Command messages
-    cartpole: ``geometry_msgs/msg/WrenchStamped``, force.x = the action (N).
-    queues: ``sensor_msgs/msg/JointState``, name=[queue_1..], position=the service vector (0/1).
+    ``geometry_msgs/msg/WrenchStamped``: force.x = the one action entry (the cartpole, N).
+    ``sensor_msgs/msg/JointState``: position = the action row (the queues' 0/1 service vector).
 """
 from __future__ import annotations
 
@@ -30,8 +32,7 @@ from improper_mixer.cdr import (JointStatePacker, WrenchPacker, pack_clock, pars
 from improper_mixer.ros_util import (CLOCK_QOS, DEFAULT_EXECUTOR, LATCHED_QOS, STREAM_QOS,  # noqa: F401
                                      make_executor, spin_nodes, stamp_ns)
 
-__all__ = ['STREAM_QOS', 'LATCHED_QOS', 'CLOCK_QOS', 'PLANT_COMMAND_TYPES', 'CONTROLLER_COMMAND_TYPES',
-           'StateCodec', 'WrenchCommandCodec', 'JointCommandCodec', 'command_codec', 'JointStatePacker',
+__all__ = ['STREAM_QOS', 'LATCHED_QOS', 'CLOCK_QOS', 'StateCodec', 'WrenchCommandCodec', 'JointCommandCodec', 'command_codec', 'JointStatePacker',
            'WrenchPacker', 'pack_clock', 'parse_joint_state', 'parse_wrench_force_x', 'declare_defaults',
            'parameters_dict', 'make_executor', 'spin_nodes', 'run_node', 'stamp_ns', 'DEFAULT_EXECUTOR']
 
@@ -39,14 +40,8 @@ __all__ = ['STREAM_QOS', 'LATCHED_QOS', 'CLOCK_QOS', 'PLANT_COMMAND_TYPES', 'CON
 # reads and writes serialized messages (subscriptions with raw=True, publish(bytes)) through
 # improper_mixer.cdr; the codecs below map them to the models' rows.
 
-# Command message type by plant kind (what the plant subscribes to) and by controller kind.
-PLANT_COMMAND_TYPES = {'cartpole': 'geometry_msgs/msg/WrenchStamped', 'two_queues': 'sensor_msgs/msg/JointState',
-                       'path_graph': 'sensor_msgs/msg/JointState'}
-CONTROLLER_COMMAND_TYPES = {'linear_feedback': 'geometry_msgs/msg/WrenchStamped', 'queue': 'sensor_msgs/msg/JointState'}
-
-
 class StateCodec:
-    """State row <-> serialized ``JointState`` for one plant kind.
+    """State row <-> serialized ``JointState`` for one plant.
 
     ``interleaved`` (cartpole): the row is [p0, v0, p1, v1, ...], published as position=[p0, p1],
     velocity=[v0, v1] under ``joint_names``. Otherwise the row is published as position.
@@ -57,19 +52,23 @@ class StateCodec:
         self.interleaved = bool(interleaved)
         n = self.state_dim // 2 if interleaved else self.state_dim
         if joint_names is None:
-            joint_names = ['cart', 'pole'] if interleaved and n == 2 else [f'queue_{i + 1}' for i in range(n)]
+            joint_names = [f'joint_{i + 1}' for i in range(n)]
         self.joint_names = list(joint_names)
         if len(self.joint_names) != n:
             raise ValueError(f'{len(self.joint_names)} joint names for a state of {state_dim} entries')
         self.packer = JointStatePacker(self.joint_names, n, n if interleaved else 0)
 
     @classmethod
-    def for_plant_kind(cls, kind: str, state_dim: int) -> 'StateCodec':
-        return cls(state_dim, interleaved=(kind == 'cartpole'))
+    def for_plant(cls, spec, state_dim: int) -> 'StateCodec':
+        """The codec of a plant's state (a :class:`improper_mixer.plants.PlantSpec`)."""
+        n = state_dim // 2 if spec.interleaved_state else state_dim
+        names = spec.joint_names(n) if spec.joint_names is not None else None
+        return cls(state_dim, interleaved=spec.interleaved_state, joint_names=names)
 
     @classmethod
-    def for_controller_kind(cls, kind: str, state_dim: int) -> 'StateCodec':
-        return cls(state_dim, interleaved=(kind == 'linear_feedback'))
+    def for_controller(cls, kind, state_dim: int) -> 'StateCodec':
+        """The decoder a controller of ``kind`` (a :class:`improper_mixer.plants.ControllerKind`) reads states with."""
+        return cls(state_dim, interleaved=kind.interleaved_state)
 
     def pack(self, sec: int, nanosec: int, row) -> bytes:
         """The serialized state message of a state row (1-D, length state_dim)."""

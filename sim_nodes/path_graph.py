@@ -43,7 +43,8 @@ from .queues import DEFAULT_BUFFER, _check_buffer, _check_name, _check_rates, _s
 
 __all__ = ['PathGraph', 'MaxWeight', 'MaxEgressRate', 'FixedSet', 'independent_sets', 'set_matrix',
            'is_independent', 'mean_delays', 'DelayRow', 'PAPER_SETS', 'PAPER_ARRIVAL_RATE',
-           'PAPER_TABLE2', 'TABLE2_HORIZON', 'path_graph_controllers', 'discounted_backlogs']
+           'PAPER_TABLE2', 'TABLE2_HORIZON', 'path_graph_controllers', 'discounted_backlogs', 'PLANT',
+           'build_plant', 'delay_figures']
 
 PAPER_ARRIVAL_RATE = 0.495
 #: The paper's independent sets of the 4-link path graph, in its order (1-based links).
@@ -433,3 +434,39 @@ def _run_rows(rows, trials, horizon, gamma, seed, plant):
         else:
             ctrls, p = [spec], np.ones(1)
         yield label, rollout(plant, ctrls, np.broadcast_to(p, (trials, len(p))), horizon, gamma, noise, unif)
+
+
+# -- the plant's registry entry (improper_mixer.plants) --------------------------------------------
+def build_plant(params: dict) -> PathGraph:
+    """The model for a ``plant`` node's parameters: ``n_links``, ``arrival_rates`` (one, or one per
+    link), ``buffer``."""
+    return PathGraph(n_links=int(params.get('n_links', 4)),
+                     arrival_rates=[float(x) for x in params.get('arrival_rates', [0.495])],
+                     buffer=int(params.get('buffer', 500)))
+
+
+def delay_figures(experiment, probabilities, seed, *, delay_kw=None, **options) -> dict:
+    """Table 2 for a mixture: the mean packet delay (Little's law) of every base controller and
+    of the mixture (``learned``), over ``trials`` episodes of ``horizon`` slots."""
+    kw = dict(delay_kw or {})
+    trials = int(kw.get('trials', 200))
+    horizon = TABLE2_HORIZON if kw.get('horizon') is None else int(kw['horizon'])
+    rows = {c.name: c for c in experiment.controllers}
+    rows['learned'] = (list(experiment.controllers), np.asarray(probabilities, dtype=np.float64))
+    table = mean_delays(rows, trials=trials, horizon=horizon, seed=seed, plant=experiment.plant)
+    return {'delays': {'trials': trials, 'horizon': horizon,
+                       'rows': {k: {'mean': v.mean, 'std': v.std} for k, v in table.items()}}}
+
+
+def _plant_entry():
+    from improper_mixer.plants import PlantSpec
+
+    from .queues import QUEUE_CONTROLLER, sample_queue_states
+    return PlantSpec('path_graph', build_plant, 0.01, 'queue_sim', 'sensor_msgs/msg/JointState', (QUEUE_CONTROLLER,),
+                     joint_names=lambda n: [f'queue_{i + 1}' for i in range(n)], figures=delay_figures,
+                     sample_states=sample_queue_states, node_class='sim_nodes.sim_node:SimNode')
+
+
+#: This plant's entry in :mod:`improper_mixer.plants` (state: JointState name=[queue_1..queue_N],
+#: position = the backlogs; command: JointState position = the 0/1 service vector; 0.01 s a slot).
+PLANT = _plant_entry()

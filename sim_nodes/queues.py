@@ -44,7 +44,8 @@ from improper_mixer import compiled
 
 __all__ = ['TwoQueues', 'AlwaysServe', 'LongestQueueFirst', 'paper_nonstationary_schedule',
            'always_serve_value', 'appendix_always_serve_value', 'appendix_always_serve_bound',
-           'PAPER_NONSTATIONARY_RATES', 'DEFAULT_BUFFER']
+           'PAPER_NONSTATIONARY_RATES', 'DEFAULT_BUFFER', 'PLANT', 'QUEUE_CONTROLLER', 'build_plant',
+           'build_queue_controller', 'schedule_phases', 'sample_queue_states']
 
 DEFAULT_BUFFER = 500
 PAPER_NONSTATIONARY_RATES = ((0.3, 0.6), (0.6, 0.3), (0.49, 0.49))
@@ -323,3 +324,93 @@ def always_serve_value(rates, gamma: float, horizon: int, queue: int = 1,
             capped[i] -= np.sum((kk - buffer) * stats.binom.pmf(kk, t[i], lam_o))
     served = np.where(t >= 1, lam_s, 0.0)
     return float(np.sum(gamma ** t * (served + capped)))
+
+
+# -- the plant's registry entry (improper_mixer.plants) --------------------------------------------
+def build_plant(params: dict) -> TwoQueues:
+    """The model for a ``plant`` node's parameters: ``arrival_rates`` (pairs, flattened: one pair per
+    schedule phase), ``schedule_episodes`` (the switch points), ``buffer``."""
+    rates = [float(x) for x in params.get('arrival_rates', [0.49, 0.49])]
+    if len(rates) % 2:
+        raise ValueError(f'plant.arrival_rates must hold pairs (lambda_1, lambda_2), got {rates}')
+    schedule = [rates[i:i + 2] for i in range(0, len(rates), 2)]
+    switches = [int(e) for e in params.get('schedule_episodes', [])]
+    if len(switches) != len(schedule) - 1:
+        raise ValueError(f'plant.schedule_episodes needs {len(schedule) - 1} switch points for '
+                         f'{len(schedule)} rate pairs, got {switches}')
+    return TwoQueues(arrival_rates=schedule, schedule_episodes=switches, buffer=int(params.get('buffer', 500)))
+
+
+QUEUE_POLICIES = ('always', 'lqf', 'max_weight', 'max_egress', 'fixed_set')
+
+
+def build_queue_controller(name: str, params: dict):
+    """A ``queue`` controller node's policy: ``policy`` (always | lqf, two queues; max_weight |
+    max_egress | fixed_set, the path graph), ``queue`` (always, 1-based), ``set`` (fixed_set,
+    1-based links), ``n_links`` (path graph)."""
+    policy = params.get('policy')
+    if policy == 'always':
+        return AlwaysServe(int(params.get('queue', 1)), name=name)
+    if policy == 'lqf':
+        return LongestQueueFirst(name=name)
+    if policy in ('max_weight', 'max_egress', 'fixed_set'):
+        from . import path_graph  # imports this module: not at the top
+        n_links = int(params.get('n_links', 4))
+        if policy == 'max_weight':
+            return path_graph.MaxWeight(n_links, name=name)
+        if policy == 'max_egress':
+            return path_graph.MaxEgressRate(n_links, name=name)
+        return path_graph.FixedSet([int(x) for x in params.get('set', [])], n_links, name=name)
+    raise ValueError(f'{name}.policy must be one of {", ".join(QUEUE_POLICIES)}; got {policy!r}')
+
+
+def schedule_phases(params: dict) -> list:
+    """[(first global episode, arrival-rate pair)] of a two-queue plant's schedule."""
+    rates = [float(x) for x in params.get('arrival_rates', [])]
+    pairs = [rates[i:i + 2] for i in range(0, len(rates), 2)]
+    starts = [0] + [int(e) for e in params.get('schedule_episodes', [])]
+    return list(zip(starts, pairs))
+
+
+def _bound_figures(experiment, probabilities, seed, **options) -> dict:
+    """The paper's bound on the cost of 'always serve queue i', lambda_j gamma / (1 - gamma)^2,
+    at the rates of the schedule's last phase."""
+    rates = schedule_phases(experiment.plant_params)[-1][1]
+    g = experiment.gamma
+    if rates is None or len(rates) != 2:
+        return {'always_serve_cost_bound': {}}
+    return {'always_serve_cost_bound': {'always_q1': rates[1] * g / (1 - g) ** 2,
+                                        'always_q2': rates[0] * g / (1 - g) ** 2}}
+
+
+def sample_queue_states(rng, n, plant):
+    """Backlogs 0..30 on every queue, a tenth of the rows with some queues empty (ties and zeros)."""
+    q = rng.integers(0, 31, size=(n, int(plant.state_dim))).astype(np.float64)
+    q[rng.random(q.shape) < 0.1] = 0.0
+    return q
+
+
+def _example_controllers():
+    from . import path_graph
+    return [AlwaysServe(1, name='always_q1'), AlwaysServe(2, name='always_q2'), LongestQueueFirst(),
+            *path_graph.path_graph_controllers(4)]
+
+
+def _plant_entry():
+    from improper_mixer.plants import ControllerKind, PlantSpec
+    queue = ControllerKind('queue', build_queue_controller, 'queue_controller', 'sensor_msgs/msg/JointState',
+                           state_dim=lambda params: int(params.get('n_links', 2)), resizable=True,
+                           defaults={'policy': 'always', 'queue': 1, 'n_links': 4},
+                           examples=_example_controllers,
+                           node_class='sim_nodes.controller_nodes:ControllerNode')
+    plant = PlantSpec('two_queues', build_plant, 0.01, 'queue_sim', 'sensor_msgs/msg/JointState', (queue,),
+                      joint_names=lambda n: [f'queue_{i + 1}' for i in range(n)], figures=_bound_figures,
+                      phases=schedule_phases, sample_states=sample_queue_states,
+                      node_class='sim_nodes.sim_node:SimNode')
+    return queue, plant
+
+
+#: The ``queue`` controller kind (``queue_controller``): serves the two queues and the path graph.
+#: This plant's entry in :mod:`improper_mixer.plants` (state: JointState name=[queue_1, queue_2],
+#: position = the backlogs; command: JointState position = the 0/1 service vector; 0.01 s a slot).
+QUEUE_CONTROLLER, PLANT = _plant_entry()

@@ -5,7 +5,8 @@ Topics and service (relative, so a scenario runs in its namespace; see docs/desi
 * publishes ``~/state`` (sensor_msgs/JointState, stamped with sim time), ``~/reward``
   (JointState name=[reward, terminated], stamped with the state the step started from) and
   ``/clock`` (rosgraph_msgs/Clock) every tick;
-* subscribes ``~/command`` (WrenchStamped for the cartpole, JointState for the queues);
+* subscribes ``~/command`` (the plant's command type in :mod:`improper_mixer.plants`:
+  WrenchStamped for the cartpole, JointState for the queues);
 * serves ``~/reset`` (std_srvs/Trigger): the k-th reset (k = 0, 1, ...) starts block k of the
   plant stream ``EpisodeStream(seed, PLANT, stride)``, draws the start noise, resets the model
   (``episodes=[k]``), advances sim time by ``dt``, publishes /clock and the new state and answers
@@ -34,27 +35,25 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from improper_mixer import scenarios
+from improper_mixer import plants
 from improper_mixer.cdr import STAMP as _STAMP
 from improper_mixer.plant import noise_stride
 from improper_mixer.streams import PLANT, EpisodeStream
 
-from .node_common import (CLOCK_QOS, PLANT_COMMAND_TYPES, STREAM_QOS, JointStatePacker, StateCodec, command_codec,
-                          declare_defaults, pack_clock, parameters_dict, run_node)
+from .node_common import (CLOCK_QOS, STREAM_QOS, JointStatePacker, StateCodec, command_codec, declare_defaults,
+                          pack_clock, parameters_dict, run_node)
 
-__all__ = ['SimNode', 'DEFAULT_DT', 'main']
-
-# Sim seconds per tick: the cartpole's tau (gymnasium CartPole-v1), one slot for the queues.
-DEFAULT_DT = {'cartpole': 0.02, 'two_queues': 0.01, 'path_graph': 0.01}
+__all__ = ['SimNode', 'main']
 
 
 class SimNode(Node):
     """A plant model behind the lockstep protocol.
 
-    Parameters (ROS): ``plant`` (cartpole | two_queues | path_graph) and the model's own (see
-    scenarios.build_plant), ``seed``, ``episode_length``, ``mode`` (lockstep | realtime),
-    ``rate`` (Hz, real time), ``dt`` (sim seconds per tick; 0: the plant's default),
-    ``stale_ticks`` (real time: a command older than this many ticks is ignored).
+    Parameters (ROS): ``plant`` (a plant of :mod:`improper_mixer.plants`: cartpole, two_queues,
+    path_graph, ...), ``plant_module`` (optional: the module that registers it) and the model's
+    own (the spec's ``build`` and ``defaults``), ``seed``, ``episode_length``, ``mode`` (lockstep
+    | realtime), ``rate`` (Hz, real time), ``dt`` (sim seconds per tick; 0: the plant's
+    ``dt``), ``stale_ticks`` (real time: a command older than this many ticks is ignored).
     """
 
     def __init__(self, node_name: str = 'plant', *, default_plant: str = 'two_queues', **kwargs):
@@ -65,8 +64,13 @@ class SimNode(Node):
                                 'rate': 50.0, 'dt': 0.0, 'stale_ticks': 2})
         params = parameters_dict(self)
         self.kind = str(params['plant'])
-        if self.kind not in PLANT_COMMAND_TYPES:
-            raise ValueError(f"parameter plant must be one of {', '.join(PLANT_COMMAND_TYPES)}, got {self.kind!r}")
+        try:
+            self.spec = plants.plant_spec(self.kind, params.get('plant_module') or None)
+        except ValueError as exc:
+            valid = ', '.join(sorted(n for n, s in plants.registered_plants().items() if s.executable))
+            raise ValueError(f'parameter plant must be one of {valid}, got {self.kind!r} ({exc})') from None
+        declare_defaults(self, dict(self.spec.defaults))
+        params = parameters_dict(self)
         self.mode = str(params['mode'])
         if self.mode not in ('lockstep', 'realtime'):
             raise ValueError(f"parameter mode must be 'lockstep' or 'realtime', got {self.mode!r}")
@@ -74,8 +78,8 @@ class SimNode(Node):
         self.episode_length = int(params['episode_length'])
         if self.episode_length < 1:
             raise ValueError(f'parameter episode_length must be >= 1, got {self.episode_length}')
-        self.plant = scenarios.build_plant(params)
-        dt = float(params['dt']) or float(getattr(self.plant, 'tau', 0.0) or DEFAULT_DT[self.kind])
+        self.plant = self.spec.build(params)
+        dt = float(params['dt']) or float(self.spec.dt)
         if not dt > 0:
             raise ValueError(f'parameter dt must be > 0, got {dt}')
         self.dt = dt
@@ -106,9 +110,9 @@ class SimNode(Node):
 
         # Messages are written and read serialized (see node_common: the hot loop's Python time
         # was mostly message objects); the layouts are fixed once here.
-        self.codec = StateCodec.for_plant_kind(self.kind, int(self.plant.state_dim))
+        self.codec = StateCodec.for_plant(self.spec, int(self.plant.state_dim))
         self.reward_packer = JointStatePacker(['reward', 'terminated'], 2)
-        self.cmd_codec = command_codec(PLANT_COMMAND_TYPES[self.kind], self.action_dim)
+        self.cmd_codec = command_codec(self.spec.command_type, self.action_dim)
         self.command_type = self.cmd_codec.type_name
 
         self.state_pub = self.create_publisher(JointState, '~/state', STREAM_QOS)

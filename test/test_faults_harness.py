@@ -4,10 +4,11 @@ Used by test/test_faults.py. Every node is the colcon-installed executable (what
 improper_mixer X`` runs), started in its own process group and stopped by PID / process group
 only; every graph lives in the domain the ``ros_domain`` fixture hands out.
 
-* :class:`Graph` starts the nodes of a scenario (``config/<scenario>.yaml`` plus a per-start
-  overrides file whose section names the node fully, ``/<ns>/<node>``, so it beats the
-  scenario's ``/**/<node>`` sections, as improper-mixer-run does) and can kill, stop (SIGSTOP),
-  continue and restart any of them.
+* :class:`Graph` starts the nodes of a scenario as its graph plan says
+  (:func:`improper_mixer.graph_plan.plan_graph`, the plan improper-mixer-run starts: executables,
+  ``config/<scenario>.yaml`` plus a per-start overrides file whose section names the node fully,
+  ``/<ns>/<node>``, use_sim_time for all but the plant) and can kill, stop (SIGSTOP), continue and
+  restart any of them.
 * :class:`Probe` is an rclpy node in the test process, on its own context and executor thread,
   that records what the graph says: ``plant/command``, ``plant/state``, ``mixer/selected``,
   every controller's command, ``mixer/progress`` and ``/diagnostics``, each with its arrival
@@ -97,29 +98,23 @@ class Graph:
         self.procs: dict[str, list[Proc]] = {}
         self.starts = 0
 
+    def plan(self, params: dict | None = None):
+        """The graph plan with this graph's shared overrides and ``params`` ({node: {param: value}})."""
+        from improper_mixer.graph_plan import plan_graph
+        return plan_graph(self.sc, namespace=self.ns, shared=self.shared, node_params=params)
+
     def executable(self, name: str) -> str:
-        from improper_mixer import scenarios
-        if name == 'plant':
-            return exe(scenarios.PLANT_EXECUTABLES[self.sc.plant['plant']])
-        if name == 'mixer':
-            return exe('mixer')
-        section = dict(self.sc.controllers).get(name)
-        if section is None:
-            raise KeyError(f'{name} is not a node of {self.sc.name}')
-        return exe(scenarios.CONTROLLER_EXECUTABLES[section['kind']])
+        return exe(self.plan().node(name).executable)
 
     def command(self, name: str, params: dict, node_name: str | None = None) -> list:
         """The command line of ``name`` with ``params`` in an overrides file of its own."""
         node_name = node_name or name
         self.starts += 1
-        p = dict(self.shared)
-        if name != 'plant':
-            p['use_sim_time'] = True
-        p.update(params)
+        plan = self.plan({name: params})
+        node = plan.node(name)
         path = self.dir / f'overrides-{node_name}-{self.starts}.yaml'
-        path.write_text(yaml.safe_dump({f'{self.ns}/{node_name}': {'ros__parameters': p}}))
-        return [self.executable(name), '--ros-args', '--params-file', str(self.sc.path), '--params-file', str(path),
-                '-r', f'__ns:={self.ns}', '-r', f'__node:={node_name}']
+        path.write_text(yaml.safe_dump({f'{self.ns}/{node_name}': {'ros__parameters': node.params}}))
+        return [exe(node.executable), *plan.ros_args(node, path, node_name=node_name)]
 
     def start(self, name: str, **params) -> Proc:
         cmd = self.command(name, params)

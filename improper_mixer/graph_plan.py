@@ -1,0 +1,195 @@
+"""The graph of one run, planned once: which nodes, which executables, with which parameters.
+
+A scenario's graph is the simulator ``plant``, one process per base controller (the node named
+after the controller) and the ``mixer``, all in the namespace ``/<scenario_with_underscores>``,
+every one started with the scenario file and, after it, an overrides file whose sections name
+each node fully (``/<ns>/<node>``) so that they beat the file's ``/**/<node>`` sections.
+``use_sim_time`` is true for every node but the plant, which publishes ``/clock``.
+
+:func:`plan_graph` writes that down as plain Python (:class:`GraphPlan`, no rclpy, no launch), and
+every starter reads it: ``improper-mixer-run`` in both layouts (:mod:`improper_mixer.run`), the
+launch files (``launch/_scenario_launch.py``) and the fault-test harness
+(``test/test_faults_harness.py``). :func:`parse_set` is the one parser of ``--set NODE.PARAM=VALUE``
+(the orchestrator and the offline experiment CLI).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import yaml
+
+from .config import MIXER_DEFAULTS
+
+__all__ = ['PlannedNode', 'GraphPlan', 'plan_graph', 'namespace_of', 'parse_set', 'coerce_like']
+
+
+def namespace_of(scenario_name: str) -> str:
+    """The namespace of a scenario's graph: ``/`` + its name with ``-`` as ``_``."""
+    return '/' + scenario_name.replace('-', '_')
+
+
+def coerce_like(value, like):
+    """``value`` with the type of ``like`` where that is a widening (int -> float, to str).
+
+    A ROS parameter keeps the type it was declared with: ``--set mixer.learning_rate=1`` must
+    reach the node as 1.0, not as an integer the double parameter refuses.
+    """
+    if isinstance(like, float) and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if isinstance(like, list) and like and isinstance(like[0], float) and isinstance(value, list):
+        return [float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in value]
+    if isinstance(like, str) and not isinstance(value, str):
+        return str(value) if not isinstance(value, bool) else ('true' if value else 'false')
+    return value
+
+
+def parse_set(items, nodes=None) -> dict:
+    """``['plant.reward=alive', 'k_plus.delta_seed=26']`` -> ``{'plant': {'reward': 'alive'}, ...}``.
+
+    Values are parsed as YAML (numbers, booleans and lists work; an empty value is the empty
+    string). With ``nodes`` (the valid node names), a node outside them is an error naming them.
+    Every malformed item raises ValueError with a one-line message.
+    """
+    out: dict = {}
+    for item in items or ():
+        key, sep, text = str(item).partition('=')
+        node, dot, param = key.partition('.')
+        if not sep or not dot or not node or not param:
+            raise ValueError(f'--set takes node.param=value, got {item!r}')
+        try:
+            value = yaml.safe_load(text) if text != '' else ''
+        except yaml.YAMLError as exc:
+            problem = getattr(exc, 'problem', None) or type(exc).__name__
+            raise ValueError(f'--set {item!r}: the value is not valid YAML ({problem})') from None
+        out.setdefault(node, {})[param] = value
+    if nodes is not None:
+        unknown = sorted(set(out) - set(nodes))
+        if unknown:
+            raise ValueError(f'--set names unknown nodes {unknown}; nodes: {", ".join(nodes)}')
+    return out
+
+
+@dataclass
+class PlannedNode:
+    """One node of the graph: its name, executable, role, kind and this run's parameter overrides."""
+
+    name: str
+    executable: str | None
+    role: str                      # plant | controller | mixer | recorder
+    params: dict = field(default_factory=dict)
+    kind: str | None = None        # the plant's name or the controller's kind
+
+    @property
+    def exe(self) -> str | None:
+        return self.executable
+
+    @property
+    def use_sim_time(self) -> bool:
+        return self.role != 'plant'
+
+
+@dataclass
+class GraphPlan:
+    """The nodes of a run in start order, their namespace and the scenario file they all read."""
+
+    scenario: object               # improper_mixer.scenarios.Scenario
+    namespace: str
+    nodes: list
+
+    def __iter__(self):
+        return iter(self.nodes)
+
+    def __len__(self):
+        return len(self.nodes)
+
+    def node(self, name: str) -> PlannedNode:
+        for n in self.nodes:
+            if n.name == name:
+                return n
+        raise KeyError(f'{name} is not a node of {self.scenario.name}; nodes: {", ".join(self.names)}')
+
+    @property
+    def names(self) -> list:
+        return [n.name for n in self.nodes]
+
+    def overrides_yaml(self, nodes=None) -> str:
+        """This run's overrides as a parameters file, one section per node under its full name.
+
+        Why a file and not ``-p``: rcl files ``-p`` values under ``/**``, which any node-specific
+        section of the scenario file (``/**/mixer``) beats, so ``-p runs:=2`` would be silently
+        ignored for a key the scenario sets. A second ``--params-file`` whose sections name the
+        node fully (``/<ns>/mixer``) comes later in the merged parameter list and wins. Empty
+        lists are left out (a parameters file cannot say their element type).
+        """
+        doc = {}
+        for n in self.nodes if nodes is None else nodes:
+            params = {k: v for k, v in n.params.items() if not (isinstance(v, (list, tuple)) and not v)}
+            if params:
+                doc[f'{self.namespace}/{n.name}'] = {'ros__parameters': params}
+        return yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=1 << 16)
+
+    def ros_args(self, node: PlannedNode, overrides_file=None, node_name: str | None = None) -> list:
+        """``--ros-args --params-file <scenario> [--params-file <overrides>] -r __ns:=... -r __node:=...``"""
+        args = ['--ros-args', '--params-file', str(self.scenario.path)]
+        if overrides_file is not None:
+            args += ['--params-file', str(overrides_file)]
+        return args + ['-r', f'__ns:={self.namespace}', '-r', f'__node:={node_name or node.name}']
+
+    def launch_nodes(self) -> list:
+        """``[{name, executable, namespace, params_file, use_sim_time}]`` for launch_ros ``Node``s."""
+        return [{'name': n.name, 'executable': n.executable, 'namespace': self.namespace.lstrip('/'),
+                 'params_file': str(self.scenario.path), 'use_sim_time': n.use_sim_time} for n in self.nodes]
+
+
+def plan_graph(sc, *, namespace: str | None = None, shared: dict | None = None, node_params: dict | None = None,
+               sets: dict | None = None) -> GraphPlan:
+    """The plant, the controllers (in the mixer's order) and the mixer of scenario ``sc``.
+
+    Parameters
+    ----------
+    sc : improper_mixer.scenarios.Scenario
+    namespace : str, optional
+        Default :func:`namespace_of` the scenario's name.
+    shared : dict, optional
+        Overrides for every node (e.g. ``seed``, ``episode_length``).
+    node_params : dict, optional
+        ``{node: {param: value}}`` overrides, taken as given.
+    sets : dict, optional
+        ``{node: {param: value}}`` from :func:`parse_set` (``all`` for every node), coerced to the
+        type of the scenario's (or the mixer's default) value; applied last.
+
+    The executables come from the plant registry (:mod:`improper_mixer.plants`): the plant's
+    simulator and each controller kind's executable, as the scenario file names them (an
+    override of ``plant.plant`` reaches the node, whose error then names the valid plants).
+    """
+    namespace = namespace or namespace_of(sc.name)
+    shared = dict(shared or {})
+    node_params = node_params or {}
+    sets = sets or {}
+
+    def params_for(name, section, role):
+        p = dict(shared)
+        if role != 'plant':
+            p['use_sim_time'] = True
+        p.update(node_params.get(name, {}))
+        for src in (sets.get('all', {}), sets.get(name, {})):
+            for k, v in src.items():
+                like = section.get(k, MIXER_DEFAULTS.get(k) if role == 'mixer' else None)
+                p[k] = coerce_like(v, like)
+        return p
+
+    spec = sc.plant_spec
+    if not spec.executable:
+        raise ValueError(f'{sc.path}: plant {spec.name!r} has no simulator executable (offline only)')
+    nodes = [PlannedNode('plant', spec.executable, 'plant', params_for('plant', sc.plant, 'plant'), kind=spec.name)]
+    for name, section in sc.controllers:
+        try:
+            kind = sc.controller_kind(name)
+        except ValueError as exc:
+            raise ValueError(f'{sc.path}: {name}.kind: {exc}') from None
+        if not kind.executable:
+            raise ValueError(f'{sc.path}: controller kind {kind.kind!r} of {name} has no executable (offline only)')
+        nodes.append(PlannedNode(name, kind.executable, 'controller', params_for(name, section, 'controller'),
+                                 kind=kind.kind))
+    nodes.append(PlannedNode('mixer', 'mixer', 'mixer', params_for('mixer', sc.mixer, 'mixer')))
+    return GraphPlan(sc, namespace, nodes)
