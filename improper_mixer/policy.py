@@ -3,11 +3,15 @@
 The policy pi_theta picks controller m with probability softmax(theta)_m, independently at every
 tick, and applies that controller's action. Everything here is vectorised over a leading batch
 axis and is shared by the offline rollouts and the ROS mixer node, so both sample the same
-controller from the same uniform number.
+controller from the same uniform number: :func:`sample_index` is the one draw rule (written in
+:mod:`improper_mixer.compiled`, next to its compiled twin).
 """
 from __future__ import annotations
 
 import numpy as np
+
+# The draw rule lives next to its compiled twin (improper_mixer.compiled: the same-float rules).
+from .compiled import sample_index
 
 __all__ = [
     'softmax', 'cumulative', 'sample_index', 'score', 'validate_theta', 'validate_probabilities',
@@ -61,32 +65,6 @@ def cumulative(probabilities) -> np.ndarray:
     for k in range(1, p.shape[-1]):
         np.add(p[..., k - 1], p[..., k], out=p[..., k])
     return p
-
-
-def sample_index(cdf, u) -> np.ndarray:
-    """Invert a cumulative table: the controller index m with cdf[m-1] <= u < cdf[m].
-
-    ``cdf`` has shape (..., M) and ``u`` shape (...) of uniforms in [0, 1). Counting the entries
-    of cdf[:-1] that are <= u is the same inverse-CDF draw whether it runs on one episode (the
-    mixer node) or on a batch (offline rollouts), so both pick the same index from the same u.
-    Rounding that leaves cdf[-1] slightly below 1 can never produce an index past M-1, and a u
-    beyond the table's last step (possible only through that rounding) goes to the last index of
-    positive probability, never to trailing zero-probability (masked) controllers.
-    """
-    cdf = np.asarray(cdf, dtype=np.float64)
-    u = np.asarray(u, dtype=np.float64)
-    # counted one table column at a time: a sum over a short last axis is numpy's slow path
-    idx = (u >= cdf[..., 0]).astype(np.int64) if cdf.shape[-1] > 1 else np.zeros(u.shape, dtype=np.int64)
-    for k in range(1, cdf.shape[-1] - 1):
-        idx += u >= cdf[..., k]
-    # Only a u >= cdf[-1] (< 1 by rounding) can land on a trailing zero-probability entry: send it
-    # to the last index whose cdf step is positive (M-1 if the table has no step at all).
-    over = u >= cdf[..., -1]
-    if np.any(over):
-        steps = np.diff(cdf, axis=-1, prepend=0.0) > 0
-        last = cdf.shape[-1] - 1 - np.argmax(steps[..., ::-1], axis=-1)
-        idx = np.where(over, np.minimum(idx, last), idx)
-    return idx
 
 
 def score(theta, m) -> np.ndarray:

@@ -17,23 +17,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import compiled
+# the same-float rules (one draw rule, one return rule) live next to their compiled twins
+from .compiled import accumulate_return, sample_index
 from .learners import ask_together, tell_together
 from .plant import BatchPlant, check_controllers, noise_stride
-from .policy import cumulative, sample_index
+from .policy import cumulative
 from .streams import PLANT, SELECTION, BlockStream
 
 __all__ = ['EpisodeBatch', 'rollout', 'OfflineRunner', 'accumulate_return', 'discounted_returns',
            'draw_controllers']
-
-
-def accumulate_return(ret, discount, reward, gamma):
-    """One tick of the discounted return: ret + discount * reward, and the next discount.
-
-    The mixer node calls this per tick with scalars; :func:`rollout` computes the same sums for a
-    whole batch at once with :func:`discounted_returns`, which performs the same operations in the
-    same order, so both produce the same floating-point return.
-    """
-    return ret + discount * reward, discount * gamma
 
 
 @dataclass
@@ -132,36 +124,15 @@ def rollout(plant: BatchPlant, controllers, probabilities, episode_length: int, 
 def draw_controllers(cdf, uniforms) -> np.ndarray:
     """Controller indices (B, K) int64 for uniforms (B, K), each row against its own table cdf (B, M).
 
-    :func:`improper_mixer.policy.sample_index` of ``cdf[:, None, :]`` and ``uniforms``. With numba
+    :func:`improper_mixer.compiled.sample_index` of ``cdf[:, None, :]`` and ``uniforms``. With numba
     a compiled loop applies the same rule, uniform by uniform (count the entries of cdf[:-1] that
     are <= u; a u >= cdf[-1], possible only by rounding, goes to the last index of positive
     probability), instead of M broadcast comparisons over the whole batch.
     """
     if compiled.available():
-        return compiled.njit(_draw_controllers_loop)(np.ascontiguousarray(cdf, dtype=np.float64),
+        return compiled.njit(compiled.draw_controllers_loop)(np.ascontiguousarray(cdf, dtype=np.float64),
                                                      np.asarray(uniforms, dtype=np.float64))
     return sample_index(cdf[:, None, :], uniforms)
-
-
-def _draw_controllers_loop(cdf, uniforms):
-    """The compiled body of :func:`draw_controllers`."""
-    b, m = cdf.shape
-    out = np.empty(uniforms.shape, dtype=np.int64)
-    for i in range(b):
-        last = m - 1  # the last index whose cdf step is positive (m - 1 if there is none)
-        while last > 0 and not cdf[i, last] - cdf[i, last - 1] > 0:
-            last -= 1
-        if last == 0 and not cdf[i, 0] > 0:
-            last = m - 1
-        for k in range(uniforms.shape[1]):
-            u = uniforms[i, k]
-            index = 0
-            for j in range(m - 1):
-                index += u >= cdf[i, j]
-            if u >= cdf[i, m - 1]:
-                index = min(index, last)
-            out[i, k] = index
-    return out
 
 
 def _numpy_ticks(plant, controllers, states, step_noise, drawn, dwell_ticks: int, rewards):
@@ -269,23 +240,11 @@ def discounted_returns(rewards, gamma: float) -> np.ndarray:
     """
     rewards = np.asarray(rewards, dtype=np.float64)
     if rewards.ndim == 2 and compiled.available():
-        return compiled.njit(_discounted_returns_loop)(rewards, float(gamma))
+        return compiled.njit(compiled.discounted_returns_loop)(rewards, float(gamma))
     ret = np.zeros(rewards.shape[1:])
     discount = 1.0
     for row in rewards:
         ret, discount = accumulate_return(ret, discount, row, gamma)
-    return ret
-
-
-def _discounted_returns_loop(rewards, gamma):
-    """:func:`accumulate_return` over the rows of (T, B) rewards, compiled: ret + discount * r,
-    then discount * gamma (no fused multiply-add: numba does not contract them)."""
-    ret = np.zeros(rewards.shape[1])
-    discount = 1.0
-    for t in range(rewards.shape[0]):
-        for i in range(rewards.shape[1]):
-            ret[i] = ret[i] + discount * rewards[t, i]
-        discount = discount * gamma
     return ret
 
 

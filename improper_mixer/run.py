@@ -5,8 +5,10 @@
     improper-mixer-run cartpole-symmetric --set plant.reward=alive --set mixer.dwell_ticks=2
     improper-mixer-run queues-equal --layout single          # every node in this one process
 
-It loads ``config/<scenario>.yaml`` (:func:`improper_mixer.scenarios.load_scenario`) and starts,
-each as its own process in its own process group, from ``install/improper_mixer/lib/improper_mixer``:
+It loads ``config/<scenario>.yaml`` (:func:`improper_mixer.scenarios.load_scenario`), plans the
+graph (:func:`improper_mixer.graph_plan.plan_graph`, the plant registry naming the executables) and
+starts, each as its own process in its own process group, from
+``install/improper_mixer/lib/improper_mixer``:
 the recorder (unless ``--no-bag``), the simulator ``plant``, one process per base controller and,
 once those are on the graph, the ``mixer``; every one with
 
@@ -14,8 +16,8 @@ once those are on the graph, the ``mixer``; every one with
                -r __ns:=/<scenario_with_underscores> -r __node:=<name>
 
 where DIR/overrides.yaml holds this run's overrides (the CLI flags, ``--set``, use_sim_time:=true
-for all but the plant) in one section per node named ``/<ns>/<node>`` (see :func:`overrides_yaml`
-for why not ``-p``),
+for all but the plant) in one section per node named ``/<ns>/<node>`` (see
+:meth:`improper_mixer.graph_plan.GraphPlan.overrides_yaml` for why not ``-p``),
 and its output in ``DIR/logs/<node>.log``. The mixer stops by itself after ``--iterations``
 updates; the orchestrator then stops the other processes (SIGINT, then SIGTERM, then SIGKILL, by
 process group), writes ``DIR/result.json`` and prints the final probabilities. It exits 0 when
@@ -48,6 +50,7 @@ import traceback
 import yaml
 
 from . import plants, scenarios
+from .estimators import ROLLOUT_ESTIMATORS
 from .graph_plan import GraphPlan, PlannedNode, coerce_like, namespace_of, parse_set, plan_graph
 
 __all__ = ['main', 'build_plan', 'NodeSpec', 'parse_set', 'topic_table', 'summarize', 'overrides_yaml', 'ros_args']
@@ -480,7 +483,7 @@ def _parser():
     bag = ap.add_mutually_exclusive_group()
     bag.add_argument('--bag', help='bag directory (default bags/<scenario>-<UTC time>/)')
     bag.add_argument('--no-bag', action='store_true', help='do not record')
-    ap.add_argument('--estimator', choices=('paper', 'two-sided', 'score'))
+    ap.add_argument('--estimator', choices=ROLLOUT_ESTIMATORS)
     ap.add_argument('--learning-rate', type=float)
     ap.add_argument('--episodes', type=int, help='episodes per update (score estimator)')
     ap.add_argument('--runs', type=int, help='GradEst runs per update (paper estimator)')
