@@ -497,7 +497,7 @@ def evaluate_mixture(name: str, probabilities, seed: int = 0, eval_episodes: int
     if p.shape != (exp.M,) or np.any(p < 0) or not np.isclose(p.sum(), 1.0):
         raise ValueError(f'{name}: probabilities must be a distribution over {exp.names}, got {probabilities}')
     fig, steps = _figures(exp, p, seed, eval_episodes, grid_points, falls_trials, falls_horizon)
-    return _jsonable({'experiment': name, 'controllers': exp.names, 'probabilities': p, 'seed': seed,
+    return _jsonable({'experiment': exp.name, 'controllers': exp.names, 'probabilities': p, 'seed': seed,
                       **fig, 'eval_env_steps': steps})
 
 
@@ -536,6 +536,7 @@ def run_experiment(name: str, *, trials: int = 20, iterations: int | None = None
     """
     t_start = time.perf_counter()
     exp = Experiment(name, **settings)
+    name = exp.name  # a scenario file's stem
     iterations = exp.spec.iterations if iterations is None else int(iterations)
     trials = int(trials)
     if trials < 1 or iterations < 0:

@@ -37,13 +37,21 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-__all__ = ['ENTRY_POINT_GROUP', 'PLANTS_ENV', 'PlantSpec', 'ControllerKind', 'register', 'load_module',
+__all__ = ['ENTRY_POINT_GROUP', 'PLANTS_ENV', 'GENERIC_SIM_EXECUTABLE', 'GENERIC_CONTROLLER_EXECUTABLE',
+           'SIM_NODE_CLASS', 'CONTROLLER_NODE_CLASS', 'PlantSpec', 'ControllerKind', 'register', 'load_module',
            'plant_spec', 'controller_kind', 'registered_plants', 'registered_controller_kinds', 'import_object']
 
 #: Entry-point group whose entries name plant modules (each exporting ``PLANT`` or ``PLANTS``).
 ENTRY_POINT_GROUP = 'improper_mixer.plants'
 #: Environment variable listing extra plant modules (comma-separated dotted names).
 PLANTS_ENV = 'IMPROPER_MIXER_PLANTS'
+#: The generic executables: the simulator of any registered plant (parameter ``plant``) and the
+#: controller of any registered kind (parameter ``kind``); a user's plant names these.
+GENERIC_SIM_EXECUTABLE = 'plant_sim'
+GENERIC_CONTROLLER_EXECUTABLE = 'controller'
+#: The rclpy node classes those executables run (for ``--layout single``), as ``module:Class``.
+SIM_NODE_CLASS = 'sim_nodes.sim_node:SimNode'
+CONTROLLER_NODE_CLASS = 'sim_nodes.controller_nodes:ControllerNode'
 
 
 def _no_figures(experiment, probabilities, seed, **options) -> dict:
@@ -86,7 +94,7 @@ class ControllerKind:
     node_class : str or None
         ``module:Class`` of the rclpy node the executable runs, constructed as
         ``Class(name, kind=kind, **node_kwargs)``, for ``improper-mixer-run --layout single``,
-        which builds every node in one process.
+        which builds every node in one process (default :data:`CONTROLLER_NODE_CLASS`).
     """
 
     kind: str
@@ -98,7 +106,7 @@ class ControllerKind:
     resizable: bool = False
     defaults: Mapping = field(default_factory=dict)
     examples: Callable = list
-    node_class: str | None = None
+    node_class: str | None = CONTROLLER_NODE_CLASS
 
     def node_defaults(self) -> dict:
         """Every parameter default of a controller node of this kind."""
@@ -146,7 +154,8 @@ class PlantSpec:
         MDPs).
     node_class : str or None
         ``module:Class`` of the rclpy node the simulator executable runs, constructed as
-        ``Class('plant', default_plant=name, **node_kwargs)`` (``--layout single``).
+        ``Class('plant', default_plant=name, **node_kwargs)`` (``--layout single``; default
+        :data:`SIM_NODE_CLASS`).
     module : str
         The module that registered the spec (filled in by :func:`register`).
     """
@@ -164,7 +173,7 @@ class PlantSpec:
     phases: Callable = _one_phase
     sample_states: Callable | None = None
     default_controllers: Callable | None = None
-    node_class: str | None = None
+    node_class: str | None = SIM_NODE_CLASS
     module: str = ''
 
     def controller(self, kind: str) -> ControllerKind:

@@ -596,12 +596,11 @@ def _plant_entry():
     linear_feedback = ControllerKind(
         'linear_feedback', build_controller, 'linear_feedback_controller', 'geometry_msgs/msg/WrenchStamped',
         interleaved_state=True, state_dim=lambda params: 4,
-        defaults={'gain_mode': 'lqr', 'delta': 'symmetric'}, examples=_example_controllers,
-        node_class='sim_nodes.controller_nodes:ControllerNode')
+        defaults={'gain_mode': 'lqr', 'delta': 'symmetric'}, examples=_example_controllers)
     return PlantSpec('cartpole', build_plant, TAU, 'cartpole_sim', 'geometry_msgs/msg/WrenchStamped',
                      (linear_feedback,), interleaved_state=True,
                      joint_names=lambda n: ['cart', 'pole'], figures=falls_figures,
-                     sample_states=_sample_states, node_class='sim_nodes.sim_node:SimNode')
+                     sample_states=_sample_states)
 
 
 #: This plant's entry in :mod:`improper_mixer.plants` (state: JointState name=[cart, pole],

@@ -464,7 +464,7 @@ def _plant_entry():
     from .queues import QUEUE_CONTROLLER, sample_queue_states
     return PlantSpec('path_graph', build_plant, 0.01, 'queue_sim', 'sensor_msgs/msg/JointState', (QUEUE_CONTROLLER,),
                      joint_names=lambda n: [f'queue_{i + 1}' for i in range(n)], figures=delay_figures,
-                     sample_states=sample_queue_states, node_class='sim_nodes.sim_node:SimNode')
+                     sample_states=sample_queue_states)
 
 
 #: This plant's entry in :mod:`improper_mixer.plants` (state: JointState name=[queue_1..queue_N],

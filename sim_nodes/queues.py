@@ -401,12 +401,10 @@ def _plant_entry():
     queue = ControllerKind('queue', build_queue_controller, 'queue_controller', 'sensor_msgs/msg/JointState',
                            state_dim=lambda params: int(params.get('n_links', 2)), resizable=True,
                            defaults={'policy': 'always', 'queue': 1, 'n_links': 4},
-                           examples=_example_controllers,
-                           node_class='sim_nodes.controller_nodes:ControllerNode')
+                           examples=_example_controllers)
     plant = PlantSpec('two_queues', build_plant, 0.01, 'queue_sim', 'sensor_msgs/msg/JointState', (queue,),
                       joint_names=lambda n: [f'queue_{i + 1}' for i in range(n)], figures=_bound_figures,
-                      phases=schedule_phases, sample_states=sample_queue_states,
-                      node_class='sim_nodes.sim_node:SimNode')
+                      phases=schedule_phases, sample_states=sample_queue_states)
     return queue, plant
 
 
