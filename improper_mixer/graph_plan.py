@@ -181,6 +181,9 @@ def plan_graph(sc, *, namespace: str | None = None, shared: dict | None = None, 
     spec = sc.plant_spec
     if not spec.executable:
         raise ValueError(f'{sc.path}: plant {spec.name!r} has no simulator executable (offline only)')
+    if sc.mixer.get('command_type') != spec.command_type:
+        raise ValueError(f"{sc.path}: mixer.command_type is {sc.mixer.get('command_type')}, but plant "
+                         f'{spec.name!r} takes {spec.command_type}')
     nodes = [PlannedNode('plant', spec.executable, 'plant', params_for('plant', sc.plant, 'plant'), kind=spec.name)]
     for name, section in sc.controllers:
         try:

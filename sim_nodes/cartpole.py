@@ -43,7 +43,7 @@ Reward
     quadratic reward separates the mixtures from the first tick, and a fall (cost beyond
     ``cost_scale``, then the frozen zeros) costs all the remaining reward. Use it with
     ``lt = 200``, ``gamma = 0.99`` (:data:`RECOMMENDED_EPISODE_LENGTH`,
-    :data:`RECOMMENDED_GAMMA`); :data:`DEFAULT_COST_SCALE` records the measurements.
+    :data:`RECOMMENDED_GAMMA`); docs/measurements.md records the value curves behind the choice.
 
 Termination
     ``|x| > 2.4`` or ``|theta| > 12 * 2 * pi / 360`` (12 degrees), tested on the new state, as in
@@ -100,48 +100,24 @@ X_THRESHOLD = 2.4
 GAIN_MODES = ('lqr', 'lqr_plus_delta', 'lqr_minus_delta', 'given')
 
 #: The paper draws each entry of Delta "IID N(0, 0.1)"; we read 0.1 as the *standard deviation*
-#: (numpy's ``normal(0, 0.1)`` convention), then multiply by ``delta_scale``. At scale 1 no seed
-#: comes near destabilising K_opt +- Delta for gymnasium's cart-pole: K_opt (Q = I, R = 1) is
-#: about (-0.910, -2.132, -30.59, -7.842) and the closed loop has spectral radius 0.9839, so a
-#: perturbation of a few units per entry is needed. (Reading 0.1 as a variance, std 0.316, only
-#: changes the scale.)
+#: (numpy's ``normal(0, 0.1)`` convention), then multiply by ``delta_scale``: at scale 1 no seed
+#: comes near destabilising K_opt +- Delta (docs/measurements.md).
 DELTA_STD = 0.1
-#: Symmetric pair {K_opt - Delta, K_opt + Delta} (Sec. 6.1, Fig. 3b, Table 1). With seed 102 and
-#: scale 20, Delta = (1.2515, 4.3287, 1.9111, -2.1605) and, in the discrete linearisation,
-#: rho(A - B(K_opt + Delta)) = 1.0176 and rho(A - B(K_opt - Delta)) = 1.0158 (both unstable;
-#: along K_opt + s Delta the loop is stable only for -0.8 < s < 0.6), while the top Lyapunov
-#: exponent of the i.i.d. 50/50 switched system is -0.0145 per tick (steps=20000, seed=0;
-#: -0.0138..-0.0145 over seeds 0-2; K_opt alone: -0.0162). Nonlinear plant, 100 trials of 500
-#: ticks from U(-0.05, 0.05)^4 (``falls_table``, seed 0): K_opt + Delta falls 100/100 times after
-#: 214.7 ticks on average, K_opt - Delta 100/100 after 155.9, the 50/50 and the paper's 53/47
-#: mixtures never fall (500.0), K_opt never falls. Found by scanning seeds 0-199 and scales
-#: 8-40 for the cleanest single-peaked value curve V(p) under the default reward (see
-#: DEFAULT_COST_SCALE); milder scales make the corners fall later or not at all (scale 14:
-#: K_opt - Delta is stable; scale 18: 100 and 95 falls).
+#: Symmetric pair {K_opt - Delta, K_opt + Delta} (Sec. 6.1, Fig. 3b, Table 1): a seed and scale
+#: for which both gains are unstable alone and the 50/50 mixture is stable, with the cleanest
+#: single-peaked value curve V(p) under the default reward (docs/measurements.md).
 SYMMETRIC_DELTA_SEED = 102
 SYMMETRIC_DELTA_SCALE = 20.0
 #: Asymmetric pair {K_opt, K_opt + Delta} (Sec. 6.1, Fig. 3a): the same Delta, as in the paper
-#: where "Delta is a random matrix" serves both settings. K_opt + Delta is worse than K_opt in
-#: every sense: it is unstable (rho = 1.0176) and falls in 100/100 trials while K_opt never
-#: does, and its value is lower at every mixture weight (V(p) increases monotonically towards
-#: K_opt for lt = 200, gamma = 0.99). Kept as separate constants so either can be changed.
+#: where "Delta is a random matrix" serves both settings; K_opt + Delta is worse than K_opt in
+#: every sense, so the corner K_opt is optimal (docs/measurements.md). Kept as separate constants
+#: so either can be changed.
 ASYMMETRIC_DELTA_SEED = 102
 ASYMMETRIC_DELTA_SCALE = 20.0
 
-#: Default cost normalisation of the quadratic reward 1 - min(1, (x'Qx + R u^2) / cost_scale).
-#: Measured (nonlinear plant, 1000 episodes per point, symmetric pair above, p = weight of
-#: K_opt + Delta): with lt = 200, gamma = 0.99, V(p) for p = 0, 0.1, ..., 1 is
-#: 55.1 77.7 83.0 84.0 84.2 84.2 83.8 82.6 79.6 78.8 78.7 (cost_scale 10; single peak at
-#: p = 0.4-0.5, per-episode std 2.3), against 72.6 ... 86.4 ... 84.2 (std 0.24) for
-#: cost_scale 100, a bumpier curve with a dip at p = 0.8 for cost_scale 1, and a flat top for
-#: the alive reward (86.6 wherever nothing falls, so a learner with common random numbers gets
-#: an exactly zero gradient there). A two-sided SPSA learner (runs=rollouts=10, step 0.01 with
-#: the appendix's rescaling to norm 10, 4 seeds, 200 iterations) stays at p(K_opt - Delta) =
-#: 0.51-0.66 throughout (0.53-0.58 at the end) on the symmetric pair and reaches p(K_opt) = 1.00
-#: on the asymmetric pair; the one-sided paper estimator random-walks at the same step size.
-#: With lt = 30, gamma = 0.9 (0.2 s of effective horizon) *no* reward works: nothing falls
-#: within 30 ticks, and the quadratic cost prefers whichever gain is lazier in the first
-#: ticks, so the same learner drifts to the K_opt + Delta corner in both settings.
+#: Default cost normalisation of the quadratic reward 1 - min(1, (x'Qx + R u^2) / cost_scale): the
+#: scale whose value curve V(p) over the symmetric pair's mixtures has a single interior peak
+#: (with lt = 200, gamma = 0.99; docs/measurements.md has the curves for other scales).
 DEFAULT_COST_SCALE = 10.0
 #: Episode length and discount with which the rewards above give a usable learning signal.
 RECOMMENDED_EPISODE_LENGTH = 200

@@ -348,13 +348,9 @@ def mean_delays(rows=None, trials: int = 200, horizon: int = TABLE2_HORIZON, see
     two of the links, whose queues grow like 0.495 t, so their "delay" is about horizon / 4 and
     has no steady state; ``TABLE2_HORIZON = 320`` is where they come closest to the paper's ~80.
 
-    Measured (seed 0, 200 trials, horizon 320): Max Weight 7.74 (std 2.46), Max Egress Rate 7.13
-    (2.33), {1,3} 79.97 (3.16), {2,4} 80.44 (3.57), {1,4} 80.13 (3.38); MER is better than MW in
-    198 of the 200 paired trials and never worse. The paper's 22.11 and 20.96 for MW and MER are
-    not reached at a horizon where the fixed sets sit at ~80: at load 0.99 MW and MER relax very
-    slowly (horizon 4000: 21.1 and 18.8, fixed sets 441 as the unserved queues hit the cap;
-    16000: 29.8 and 26.1). See :func:`discounted_backlogs` for a reading that matches the fixed
-    sets and the paper's "standard deviation" better.
+    At load 0.99 Max Weight and Max Egress Rate relax very slowly, so the paper's delays for them
+    are not reached at the horizon where the fixed sets sit at ~80 (docs/measurements.md has the
+    figures); :func:`discounted_backlogs` is a reading that matches the fixed sets better.
 
     Parameters
     ----------
@@ -390,16 +386,10 @@ def discounted_backlogs(rows=None, trials: int = 200, horizon: int = 30, gamma: 
                         plant: PathGraph | None = None):
     """Mean discounted backlog J = E sum_{t<horizon} gamma^t sum_j Q_j(t) and its standard error.
 
-    Not a delay, but our best reading of how Table 2 was produced. With the appendix's
-    lt = 30, gamma = 0.9 (and seed 0, 200 trials) the fixed sets give J = 81.6, 82.1, 82.9 with
-    standard errors 0.96-1.01 (paper: 80.10, 80.22, 80.13 with "standard deviation" 0.90-0.92,
-    which matches a standard error over 200 trials, not the per-trial spread of ~13.6). Max
-    Weight and Max Egress Rate give 36.8 and 35.6 (s.e. 0.77, 0.72) under the paper's stated
-    dynamics, service before arrivals, against the paper's 22.11 and 20.96; if instead the
-    slot's arrivals join before the scheduler acts (not what Sec. 3.2 writes, and not what this
-    plant does) they come to about 24.5 and 23.3, with the fixed sets at about 82. Either way the
-    ranking MER < MW < fixed sets is the paper's. ``std`` of the returned rows is the standard
-    error of the mean.
+    Not a delay, but our best reading of how Table 2 was produced: with the appendix's lt = 30,
+    gamma = 0.9 the fixed sets come close to the paper's numbers, and the paper's "standard
+    deviation" matches a standard error over the trials (docs/measurements.md has the figures).
+    ``std`` of the returned rows is the standard error of the mean.
     """
     if not (0.0 < gamma <= 1.0):
         raise ValueError(f'gamma must lie in (0, 1], got {gamma}')

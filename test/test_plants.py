@@ -225,6 +225,15 @@ def test_graph_plan_of_a_scenario():
                          'params_file': str(sc.path), 'use_sim_time': False}
 
 
+def test_graph_plan_refuses_a_mixer_of_another_command_type(tank, tmp_path):
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text(TANK_SCENARIO.replace('command_type: sensor_msgs/msg/JointState',
+                                         'command_type: geometry_msgs/msg/WrenchStamped'))
+    with pytest.raises(ValueError, match="mixer.command_type is geometry_msgs/msg/WrenchStamped, but plant 'tank' "
+                                         'takes sensor_msgs/msg/JointState'):
+        plan_graph(scenarios.load_scenario(bad))
+
+
 def test_the_harness_starts_what_the_run_plans(tmp_path):
     from test_faults_harness import Graph
     g = Graph(tmp_path, 5, 'queues-equal', shared={'episode_length': 40})
