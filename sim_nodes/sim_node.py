@@ -108,8 +108,8 @@ class SimNode(Node):
         self.started = False
         self.terminated = False
 
-        # Messages are written and read serialized (see node_common: the hot loop's Python time
-        # was mostly message objects); the layouts are fixed once here.
+        # Messages are written and read serialized (building message objects would cost more
+        # Python time than the tick itself; docs/design.md); the layouts are fixed once here.
         self.codec = StateCodec.for_plant(self.spec, int(self.plant.state_dim))
         self.reward_packer = JointStatePacker(['reward', 'terminated'], 2)
         self.cmd_codec = command_codec(self.spec.command_type, self.action_dim)
