@@ -18,7 +18,8 @@ Discovery, in this order:
    of them only if the name is not an entry's; setup.py declares the project's own. Under
    ``colcon build --symlink-install`` the entry points are read from
    ``build/improper_mixer/improper_mixer.egg-info``, which the sourced environment puts on
-   ``PYTHONPATH``;
+   ``PYTHONPATH``; when this package is not installed (a checkout used without building or
+   sourcing it), its entries are read from this source tree's setup.py;
 2. the modules listed in the environment variable :data:`PLANTS_ENV` (comma-separated dotted
    names), for a plant that is not packaged;
 3. a module a scenario file names with the parameter ``plant_module`` (``my_pkg.my_plant``), which
@@ -224,10 +225,35 @@ def load_module(dotted: str) -> list:
     return [register(s, mod.__name__) for s in specs]
 
 
+def _source_tree_entries() -> list:
+    """The group's entries as this source tree's setup.py declares them, for a checkout that is not
+    built or not sourced (no installed distribution provides the group): read with ``ast``, not run."""
+    import ast
+    import pathlib
+    setup_py = pathlib.Path(__file__).resolve().parents[1] / 'setup.py'
+    try:
+        tree = ast.parse(setup_py.read_text())
+    except (OSError, SyntaxError):
+        return []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Dict):
+            for key, value in zip(node.keys, node.values):
+                if isinstance(key, ast.Constant) and key.value == ENTRY_POINT_GROUP and isinstance(value, ast.List):
+                    items = [e.value for e in value.elts if isinstance(e, ast.Constant) and isinstance(e.value, str)]
+                    return [tuple(part.strip() for part in item.split('=', 1)) for item in items if '=' in item]
+    return []
+
+
 def _entry_points() -> list:
-    """(name, module) of every entry of :data:`ENTRY_POINT_GROUP`, then of :data:`PLANTS_ENV`."""
+    """(name, module) of every entry of :data:`ENTRY_POINT_GROUP` (and, if this package is not
+    among the installed distributions that provide it, the source tree's setup.py), then of :data:`PLANTS_ENV`."""
     from importlib.metadata import entry_points
-    out = [(ep.name, ep.value.split(':')[0]) for ep in entry_points(group=ENTRY_POINT_GROUP)]
+    installed = list(entry_points(group=ENTRY_POINT_GROUP))
+    out = [(ep.name, ep.value.split(':')[0]) for ep in installed]
+    own = [ep for ep in installed
+           if ep.dist is not None and str(ep.dist.metadata['Name']).replace('-', '_') == 'improper_mixer']
+    if not own:  # this package is not installed (or not sourced): its declarations in setup.py
+        out += [(name, value.split(':')[0]) for name, value in _source_tree_entries()]
     out += [('', m.strip()) for m in os.environ.get(PLANTS_ENV, '').split(',') if m.strip()]
     return out
 

@@ -134,6 +134,17 @@ def test_entry_points_are_visible_in_the_colcon_layout():
     assert out.stdout.strip() == "['sim_nodes.queues']"
 
 
+def test_an_unbuilt_checkout_reads_the_entries_from_setup_py():
+    from importlib.metadata import entry_points
+    installed = sorted((ep.name, ep.value) for ep in entry_points(group=plants.ENTRY_POINT_GROUP))
+    assert sorted(plants._source_tree_entries()) == installed
+    env = {k: v for k, v in os.environ.items() if k != 'PYTHONPATH'}  # neither built nor sourced
+    code = 'from improper_mixer import plants; print(plants.plant_spec("path_graph").module)'
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=60, env=env,
+                         cwd=str(plants.__file__).rsplit('/improper_mixer/', 1)[0], check=True)
+    assert out.stdout.strip() == 'sim_nodes.path_graph'
+
+
 def test_improper_mixer_imports_no_plant_package():
     code = ('import sys; import improper_mixer.scenarios, improper_mixer.experiments, improper_mixer.run, '
             'improper_mixer.graph_plan, improper_mixer.plants; print([m for m in sys.modules if m.startswith("sim_nodes")])')
