@@ -47,8 +47,6 @@ import sys
 import time
 import traceback
 
-import yaml
-
 from . import plants, scenarios
 from .estimators import ROLLOUT_ESTIMATORS
 from .graph_plan import GraphPlan, PlannedNode, coerce_like, namespace_of, parse_set, plan_graph
@@ -564,7 +562,8 @@ def main(argv=None) -> int:
                 from .experiments import SPECS, evaluate_mixture
                 mixer_params = {**sc.mixer, **next(p.params for p in plan if p.role == 'mixer')}
                 result['figures'] = evaluate_mixture(
-                    sc.name if sc.name in SPECS else str(sc.path), result['final_probabilities'], int(result['seed'] or 0),
+                    sc.name if sc.name in SPECS else str(sc.path), result['final_probabilities'],
+                    int(result['seed'] or 0),
                     episode_length=int(mixer_params['episode_length']), gamma=float(mixer_params['gamma']))
             except Exception as exc:  # noqa: BLE001 - the run itself succeeded; say why there are no figures
                 result['figures'] = {'error': f'{type(exc).__name__}: {exc}'}

@@ -147,7 +147,8 @@ def test_an_unbuilt_checkout_reads_the_entries_from_setup_py():
 
 def test_improper_mixer_imports_no_plant_package():
     code = ('import sys; import improper_mixer.scenarios, improper_mixer.experiments, improper_mixer.run, '
-            'improper_mixer.graph_plan, improper_mixer.plants; print([m for m in sys.modules if m.startswith("sim_nodes")])')
+            'improper_mixer.graph_plan, improper_mixer.plants; '
+            'print([m for m in sys.modules if m.startswith("sim_nodes")])')
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == '[]'
 
