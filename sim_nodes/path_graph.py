@@ -43,7 +43,8 @@ from .queues import DEFAULT_BUFFER, _check_buffer, _check_name, _check_rates, _s
 
 __all__ = ['PathGraph', 'MaxWeight', 'MaxEgressRate', 'FixedSet', 'independent_sets', 'set_matrix',
            'is_independent', 'mean_delays', 'DelayRow', 'PAPER_SETS', 'PAPER_ARRIVAL_RATE',
-           'PAPER_TABLE2', 'TABLE2_HORIZON', 'path_graph_controllers', 'discounted_backlogs']
+           'PAPER_TABLE2', 'TABLE2_HORIZON', 'path_graph_controllers', 'discounted_backlogs', 'PLANT',
+           'build_plant', 'delay_figures']
 
 PAPER_ARRIVAL_RATE = 0.495
 #: The paper's independent sets of the 4-link path graph, in its order (1-based links).
@@ -347,13 +348,9 @@ def mean_delays(rows=None, trials: int = 200, horizon: int = TABLE2_HORIZON, see
     two of the links, whose queues grow like 0.495 t, so their "delay" is about horizon / 4 and
     has no steady state; ``TABLE2_HORIZON = 320`` is where they come closest to the paper's ~80.
 
-    Measured (seed 0, 200 trials, horizon 320): Max Weight 7.74 (std 2.46), Max Egress Rate 7.13
-    (2.33), {1,3} 79.97 (3.16), {2,4} 80.44 (3.57), {1,4} 80.13 (3.38); MER is better than MW in
-    198 of the 200 paired trials and never worse. The paper's 22.11 and 20.96 for MW and MER are
-    not reached at a horizon where the fixed sets sit at ~80: at load 0.99 MW and MER relax very
-    slowly (horizon 4000: 21.1 and 18.8, fixed sets 441 as the unserved queues hit the cap;
-    16000: 29.8 and 26.1). See :func:`discounted_backlogs` for a reading that matches the fixed
-    sets and the paper's "standard deviation" better.
+    At load 0.99 Max Weight and Max Egress Rate relax very slowly, so the paper's delays for them
+    are not reached at the horizon where the fixed sets sit at ~80 (docs/measurements.md has the
+    figures); :func:`discounted_backlogs` is a reading that matches the fixed sets better.
 
     Parameters
     ----------
@@ -389,16 +386,10 @@ def discounted_backlogs(rows=None, trials: int = 200, horizon: int = 30, gamma: 
                         plant: PathGraph | None = None):
     """Mean discounted backlog J = E sum_{t<horizon} gamma^t sum_j Q_j(t) and its standard error.
 
-    Not a delay, but our best reading of how Table 2 was produced. With the appendix's
-    lt = 30, gamma = 0.9 (and seed 0, 200 trials) the fixed sets give J = 81.6, 82.1, 82.9 with
-    standard errors 0.96-1.01 (paper: 80.10, 80.22, 80.13 with "standard deviation" 0.90-0.92,
-    which matches a standard error over 200 trials, not the per-trial spread of ~13.6). Max
-    Weight and Max Egress Rate give 36.8 and 35.6 (s.e. 0.77, 0.72) under the paper's stated
-    dynamics, service before arrivals, against the paper's 22.11 and 20.96; if instead the
-    slot's arrivals join before the scheduler acts (not what Sec. 3.2 writes, and not what this
-    plant does) they come to about 24.5 and 23.3, with the fixed sets at about 82. Either way the
-    ranking MER < MW < fixed sets is the paper's. ``std`` of the returned rows is the standard
-    error of the mean.
+    Not a delay, but our best reading of how Table 2 was produced: with the appendix's lt = 30,
+    gamma = 0.9 the fixed sets come close to the paper's numbers, and the paper's "standard
+    deviation" matches a standard error over the trials (docs/measurements.md has the figures).
+    ``std`` of the returned rows is the standard error of the mean.
     """
     if not (0.0 < gamma <= 1.0):
         raise ValueError(f'gamma must lie in (0, 1], got {gamma}')
@@ -433,3 +424,39 @@ def _run_rows(rows, trials, horizon, gamma, seed, plant):
         else:
             ctrls, p = [spec], np.ones(1)
         yield label, rollout(plant, ctrls, np.broadcast_to(p, (trials, len(p))), horizon, gamma, noise, unif)
+
+
+# -- the plant's registry entry (improper_mixer.plants) --------------------------------------------
+def build_plant(params: dict) -> PathGraph:
+    """The model for a ``plant`` node's parameters: ``n_links``, ``arrival_rates`` (one, or one per
+    link), ``buffer``."""
+    return PathGraph(n_links=int(params.get('n_links', 4)),
+                     arrival_rates=[float(x) for x in params.get('arrival_rates', [0.495])],
+                     buffer=int(params.get('buffer', 500)))
+
+
+def delay_figures(experiment, probabilities, seed, *, delay_kw=None, **options) -> dict:
+    """Table 2 for a mixture: the mean packet delay (Little's law) of every base controller and
+    of the mixture (``learned``), over ``trials`` episodes of ``horizon`` slots."""
+    kw = dict(delay_kw or {})
+    trials = int(kw.get('trials', 200))
+    horizon = TABLE2_HORIZON if kw.get('horizon') is None else int(kw['horizon'])
+    rows = {c.name: c for c in experiment.controllers}
+    rows['learned'] = (list(experiment.controllers), np.asarray(probabilities, dtype=np.float64))
+    table = mean_delays(rows, trials=trials, horizon=horizon, seed=seed, plant=experiment.plant)
+    return {'delays': {'trials': trials, 'horizon': horizon,
+                       'rows': {k: {'mean': v.mean, 'std': v.std} for k, v in table.items()}}}
+
+
+def _plant_entry():
+    from improper_mixer.plants import PlantSpec
+
+    from .queues import QUEUE_CONTROLLER, sample_queue_states
+    return PlantSpec('path_graph', build_plant, 0.01, 'queue_sim', 'sensor_msgs/msg/JointState', (QUEUE_CONTROLLER,),
+                     joint_names=lambda n: [f'queue_{i + 1}' for i in range(n)], figures=delay_figures,
+                     sample_states=sample_queue_states)
+
+
+#: This plant's entry in :mod:`improper_mixer.plants` (state: JointState name=[queue_1..queue_N],
+#: position = the backlogs; command: JointState position = the 0/1 service vector; 0.01 s a slot).
+PLANT = _plant_entry()
