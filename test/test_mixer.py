@@ -463,3 +463,53 @@ def test_any_sequence_of_faults_keeps_the_protocol(script):
             avail = np.asarray(told['available'])[0]
             assert avail[np.arange(sel.shape[1]), sel[0]].all(), 'a masked controller was recorded as applied'
     assert w.mixer.ticks <= len(w.steps)   # every tick counted is a step the plant took
+
+
+# -- deploy: learning off, freeze, runtime changes ---------------------------------------------------
+def test_learning_off_mixes_the_given_theta_and_tells_nothing():
+    w = World(n=2, learning=False, theta=[0.0, 3.0])
+    w.start()
+    w.wait(2.0)
+    assert w.mixer.ticks > 40 and not w.learner.told and w.learner.iteration == 0
+    picks = [i for i, _ in w.selected()]
+    share = picks.count(1) / len(picks)          # softmax([0, 3]) gives c1 0.953
+    assert 0.85 < share <= 1.0, share
+    assert dict(w.diag('learner')[4])['mode'] == 'deploy'
+
+
+def test_on_finish_freeze_keeps_mixing_with_the_learned_theta():
+    w = World(n=2, iterations=2, on_finish='freeze')
+    w.start(run=False)
+    w.wait(3.0)
+    assert w.mixer.phase is Phase.RUNNING and w.ended is None and w.result['iterations'] == 2
+    ticks = w.mixer.ticks
+    w.wait(1.0)
+    assert w.mixer.ticks > ticks and w.learner.iteration == 2 and len(w.learner.told) == 4
+    assert dict(w.diag('learner')[4])['mode'] == 'frozen'
+
+
+def test_switching_learning_off_mid_episode_keeps_the_plan_for_later():
+    w = World(n=2)
+    w.start()
+    w.wait(0.04)
+    plan = w.mixer.plan
+    assert w.mixer.player.t > 0 and plan is not None
+    w.mixer.set_learning(False)
+    w.wait(0.5)
+    assert not w.learner.told and w.mixer.plan is plan    # the interrupted episode was not told
+    w.mixer.set_learning(True)
+    w.wait(1.0)
+    assert w.learner.told and w.mixer.plan is not plan and w.learner.iteration >= 1
+
+
+def test_reconfigure_applies_dynamic_settings():
+    w = World(n=2)
+    w.start()
+    cfg = MixerConfig.from_params(dict(MIXER_DEFAULTS, controllers=['c0', 'c1'], estimator='score', episodes=2,
+                                       episode_length=4, learning_rate=0.25, command_limit=0.5,
+                                       dwell_ticks=3, **{'inputs.c0.timeout': 2.0, 'inputs.c1.timeout': 0.3}))
+    w.mixer.reconfigure(cfg)
+    assert w.learner.learning_rate == 0.25 and w.mixer.player.dwell == 3
+    assert w.mixer.inputs[0].timeout == 2.0 and w.mixer.limit == 0.5
+    w.wait(1.0)
+    assert all(p[0] == 0 for p in w.forwarded()[-10:])    # c1 answers 1.0 > 0.5: rejected now
