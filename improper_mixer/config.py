@@ -18,10 +18,11 @@ from dataclasses import dataclass, field
 from .estimators import ROLLOUT_ESTIMATORS
 from .learners import LearnerSettings
 
-__all__ = ['ParameterSpec', 'MIXER_PARAMETERS', 'MIXER_DEFAULTS', 'DYNAMIC_PARAMETERS', 'ON_FINISH', 'MODES', 'INPUT_DEFAULTS', 'InputConfig',
+__all__ = ['ParameterSpec', 'MIXER_PARAMETERS', 'MIXER_DEFAULTS', 'DYNAMIC_PARAMETERS', 'ON_FINISH', 'REWARD_TYPES', 'MODES', 'INPUT_DEFAULTS', 'InputConfig',
            'MixerConfig', 'learner_settings']
 
 MODES = ('lockstep', 'realtime')
+REWARD_TYPES = ('sensor_msgs/msg/JointState', 'std_msgs/msg/Float64', 'std_msgs/msg/Float32')
 _LEARNER = LearnerSettings()
 
 
@@ -51,7 +52,11 @@ MIXER_PARAMETERS = (
     _p('output_topic', 'plant/command', "where the selected controller's command goes"),
     _p('state_topic', 'plant/state', "the plant's state (stamped: matches commands to ticks in lockstep)"),
     _p('state_type', 'sensor_msgs/msg/JointState', 'message type of state_topic'),
-    _p('reward_topic', 'plant/reward', 'per-tick reward, JointState name=[reward, terminated]'),
+    _p('reward_topic', 'plant/reward', 'per-tick reward (see reward_type)'),
+    _p('reward_type', 'sensor_msgs/msg/JointState',
+       f'one of {", ".join(REWARD_TYPES)}; JointState: position [reward, terminated], stamped with the '
+       "tick's state; Float64/Float32: unstamped, in lockstep the reward after a forwarded command is its tick's"),
+    _p('terminated_topic', '', "std_msgs/Bool: true ends the episode at the tick in progress; '' = none"),
     _p('reset_service', 'plant/reset', "std_srvs/Trigger reset of the plant; '' = none (episodes are windows)"),
     _p('mode', 'lockstep', f'one of {", ".join(MODES)}'),
     _p('rate', 50.0, 'realtime mode: mixer ticks per second (> 0)', range=_POSITIVE),
@@ -120,6 +125,8 @@ class MixerConfig:
     state_topic: str = MIXER_DEFAULTS['state_topic']
     state_type: str = MIXER_DEFAULTS['state_type']
     reward_topic: str = MIXER_DEFAULTS['reward_topic']
+    reward_type: str = MIXER_DEFAULTS['reward_type']
+    terminated_topic: str | None = None
     reset_service: str | None = MIXER_DEFAULTS['reset_service']
     mode: str = MIXER_DEFAULTS['mode']
     rate: float = MIXER_DEFAULTS['rate']
@@ -172,6 +179,8 @@ class MixerConfig:
                 raise ValueError(f'parameter {key!r} must not be empty')
         if p['executor'] not in ('events', 'single'):
             raise ValueError(f"parameter 'executor' must be 'events' or 'single', got {p['executor']!r}")
+        if p['reward_type'] not in REWARD_TYPES:
+            raise ValueError(f"parameter 'reward_type' must be one of {list(REWARD_TYPES)}, got {p['reward_type']!r}")
         if p['on_finish'] not in ON_FINISH:
             raise ValueError(f"parameter 'on_finish' must be one of {list(ON_FINISH)}, got {p['on_finish']!r}")
         if not isinstance(p['learning'], bool):
@@ -183,7 +192,8 @@ class MixerConfig:
             controllers=tuple(names), inputs=inputs, learner=learner_settings(p, len(names)),
             command_type=str(p['command_type']), output_topic=str(p['output_topic']),
             state_topic=str(p['state_topic']), state_type=str(p['state_type']),
-            reward_topic=str(p['reward_topic']), reset_service=str(p['reset_service']) or None,
+            reward_topic=str(p['reward_topic']), reward_type=p['reward_type'],
+            terminated_topic=str(p['terminated_topic']) or None, reset_service=str(p['reset_service']) or None,
             mode=mode, rate=_number(p, 'rate', positive=True),
             episode_length=_integer(p, 'episode_length'), dwell_ticks=_integer(p, 'dwell_ticks'),
             iterations=iterations or None,

@@ -156,6 +156,7 @@ class Effects(Protocol):
     def log(self, level: str, text: str, throttle_s: float = 0.0, key: str | None = None) -> None:
         """level: info | warn | error; at most once per ``throttle_s`` per ``key`` (default: the text)."""
     def finished(self, ok: bool) -> None: """The run is over (FINISHED or FAILED)."""
+    def foreign_types(self) -> str: """'' or what publishes on the plant's topics with another type."""
 
 
 class Mixer:
@@ -225,6 +226,9 @@ class Mixer:
         # realtime: rewards that arrived during the current mixer tick
         self.reward_acc = 0.0
         self.reward_term = False
+        self.terminate_next = False
+        # what the plant sent, for the plant-timeout message
+        self.states_seen = self.rewards_seen = self.rewards_unmatched = 0
 
     # -- phase -----------------------------------------------------------------------------------
     def _enter(self, phase: Phase) -> None:
@@ -251,6 +255,7 @@ class Mixer:
     def on_state(self, stamp: int) -> None:
         """A plant state stamped ``stamp`` (ns) arrived."""
         self.last_plant_rx = self.clock()
+        self.states_seen += 1
         if stamp > self.last_state_stamp:
             self.last_state_stamp = stamp
         if not self.lockstep:
@@ -292,17 +297,24 @@ class Mixer:
         if self.phase is Phase.RUNNING and i == self.selected and self.lockstep:
             self._try_forward()
 
-    def on_reward(self, stamp: int, reward: float, terminated: bool) -> None:
-        """The plant's reward for the step from the state stamped ``stamp``."""
+    def on_reward(self, stamp: int | None, reward: float, terminated: bool) -> None:
+        """The plant's reward for the step from the state stamped ``stamp`` (None: an unstamped
+        reward, which in lockstep is the tick's whose command was forwarded last)."""
         self.last_plant_rx = self.clock()
+        self.rewards_seen += 1
+        terminated = terminated or self.terminate_next
         if not self.lockstep:
             if self.phase is Phase.RUNNING:
                 self.reward_acc += reward
                 self.reward_term = self.reward_term or terminated
+                self.terminate_next = False
             return
-        if self.phase is not Phase.RUNNING or not self.awaiting_reward or stamp != self.tick_stamp:
+        if self.phase is not Phase.RUNNING or not self.awaiting_reward or \
+                (stamp is not None and stamp != self.tick_stamp):
+            self.rewards_unmatched += 1
             return
         self.awaiting_reward = False
+        self.terminate_next = False
         self.ticks += 1
         if self.player.record(reward, terminated):
             self._end_episode()
@@ -332,6 +344,12 @@ class Mixer:
         if self.pending_state is not None and self.pending_state >= self.start_stamp:
             s, self.pending_state = self.pending_state, None
             self._begin_tick(s)
+
+    def on_terminated(self, terminated: bool) -> None:
+        """``terminated_topic``: true ends the episode at the tick in progress (the next reward
+        accounted is its last). A flag that arrives after that tick's reward ends the next tick."""
+        if terminated:
+            self.terminate_next = True
 
     def on_lock(self, locked: bool) -> None:
         """A message on the lock topic; takes effect at once."""
@@ -383,7 +401,8 @@ class Mixer:
         elif self.last_plant_rx is not None and now - self.last_plant_rx > cfg.plant_timeout * _NS:
             what = 'the reward of the forwarded command' if self.awaiting_reward else 'the next state'
             self._fatal(f'the plant sent nothing for {cfg.plant_timeout} s (plant_timeout) while the mixer '
-                        f'waited for {what}; stopping learning (nothing more is forwarded)')
+                        f'waited for {what} ({self._plant_silence()}); stopping learning (nothing more is '
+                        'forwarded)')
         elif self.awaiting_reward and self.pending_state is None and \
                 now - self.sent_t0 > RESEND_S * _NS * (self.resends + 1):
             self.resends += 1
@@ -413,6 +432,18 @@ class Mixer:
         self.out.publish_selected(self.selected, now)
         self.out.forward(inp.latest[1])
         inp.selected += 1
+
+    def _plant_silence(self) -> str:
+        """Which of the ways a plant can look silent this is, for the plant-timeout message."""
+        if self.rewards_unmatched:
+            return (f'{self.rewards_unmatched} reward(s) arrived but none matched the stamp of the tick '
+                    f'{self.tick_stamp}')
+        if self.states_seen and not self.rewards_seen:
+            return f'states arrive on {self.cfg.state_topic} but no reward came on {self.cfg.reward_topic}'
+        other = self.out.foreign_types()
+        if other:
+            return f'nothing of the configured types arrived: {other}'
+        return 'nothing arrived since'
 
     # -- availability: decided here, handed to the learner by the player's masks -----------------
     def _available_lockstep(self, exclude: int | None = None):
@@ -477,6 +508,7 @@ class Mixer:
         self._call_reset()
 
     def _begin_tick(self, stamp: int) -> None:
+        self.states_seen = self.rewards_seen = self.rewards_unmatched = 0
         self.tick_stamp = stamp
         self.forwarded = False
         self.tick_t0 = self.clock()

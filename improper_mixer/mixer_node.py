@@ -86,6 +86,7 @@ class MixerNode(Node):
         self._state_stamp = stamp_reader(state_cls)
         self.done = Future()
         self._throttled = {}
+        self._resolved_names = {}
         self.mixer = Mixer(cfg, cfg.learner.build(len(self.names)), self, time.monotonic_ns,
                            lambda: self.get_clock().now().nanoseconds)
         if cfg.resume:
@@ -101,7 +102,13 @@ class MixerNode(Node):
         mixer = self.mixer
         self.sub_state = self.create_subscription(
             state_cls, cfg.state_topic, lambda buf: mixer.on_state(self._state_stamp(buf)), STREAM_QOS, raw=True)
-        self.create_subscription(JointState, cfg.reward_topic, self._on_reward, STREAM_QOS, raw=True)
+        if cfg.reward_type == 'sensor_msgs/msg/JointState':  # [reward, terminated], stamped: from the bytes
+            self.create_subscription(JointState, cfg.reward_topic, self._on_reward, STREAM_QOS, raw=True)
+        else:  # std_msgs Float64 / Float32: unstamped
+            self.create_subscription(message_class(cfg.reward_type), cfg.reward_topic,
+                                     lambda msg: mixer.on_reward(None, float(msg.data), False), STREAM_QOS)
+        if cfg.terminated_topic:
+            self.create_subscription(Bool, cfg.terminated_topic, lambda msg: mixer.on_terminated(msg.data), STREAM_QOS)
         for i, inp in enumerate(cfg.inputs):
             self.create_subscription(self.command_cls, inp.topic, partial(self._on_command, i), STREAM_QOS, raw=True)
         if cfg.lock_topic:
@@ -261,20 +268,24 @@ class MixerNode(Node):
         the plant's ends of the loop are matched; a publisher of another type on an input is a
         wiring error (exit code 2)."""
         missing = []
-        for inp in self.cfg.inputs:
-            topic = self.resolve_topic_name(inp.topic)
+        cfg = self.cfg
+        wiring = [(f'the topic {{}} of input {inp.name!r}', inp.topic, 'command_type', cfg.command_type, True)
+                  for inp in cfg.inputs]
+        wiring += [('the state topic {}', cfg.state_topic, 'state_type', cfg.state_type, False),
+                   ('the reward topic {}', cfg.reward_topic, 'reward_type', cfg.reward_type, False)]
+        for what, name, key, want, required in wiring:
+            topic = self.resolve_topic_name(name)
             infos = self.get_publishers_info_by_topic(topic)
             for info in infos:
-                if info.topic_type != self.cfg.command_type:
+                if info.topic_type != want:
                     who = f"{info.node_namespace.rstrip('/')}/{info.node_name}"
-                    self.mixer.fail(f"parameter 'command_type' is {self.cfg.command_type}, but the topic {topic} of "
-                                    f'input {inp.name!r} is published as {info.topic_type} by {who}; the input '
-                                    'topics must carry command_type', code=2)
+                    self.mixer.fail(f'parameter {key!r} is {want}, but {what.format(topic)} is published as '
+                                    f'{info.topic_type} by {who}', code=2)
                     return False
-            if not infos:
+            if not infos and required:
                 missing.append(f'a publisher on {topic}')
         if self.reset_client is not None and not self.reset_client.service_is_ready():
-            missing.append(f'the service {self.reset_client.srv_name}')
+            missing.append(f'the service {self.resolve_service_name(self.reset_client.srv_name)}')
         if self.cfg.lockstep:
             # otherwise the first state or command can be lost to discovery and the loop never starts
             if not self.sub_state.get_publisher_count():
@@ -327,9 +338,14 @@ class MixerNode(Node):
         for name, level, message, hardware_id, values in self.mixer.diagnostics():
             arr.status.append(DiagnosticStatus(
                 level=bytes([level]), name=name, message=message,
-                hardware_id=hardware_id if hardware_id is not None else self.get_fully_qualified_name(),
+                hardware_id=self._resolved(hardware_id) if hardware_id is not None else self.get_fully_qualified_name(),
                 values=[KeyValue(key=k, value=v) for k, v in values]))
         self.pub_diag.publish(arr)
+
+    def _resolved(self, topic):
+        if topic not in self._resolved_names:
+            self._resolved_names[topic] = self.resolve_topic_name(topic)
+        return self._resolved_names[topic]
 
     def save_checkpoint(self, state):
         atomic_write_json(self.cfg.checkpoint_path, state)
@@ -353,6 +369,15 @@ class MixerNode(Node):
             logger.warning(text)
         else:
             logger.error(text)
+
+    def foreign_types(self):
+        cfg = self.cfg
+        found = []
+        for name, want in ((cfg.state_topic, cfg.state_type), (cfg.reward_topic, cfg.reward_type)):
+            topic = self.resolve_topic_name(name)
+            found += [f'{topic} is published as {i.topic_type}, not {want}'
+                      for i in self.get_publishers_info_by_topic(topic) if i.topic_type != want]
+        return '; '.join(found)
 
     def finished(self, ok):
         if not self.done.done():

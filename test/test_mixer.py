@@ -123,6 +123,9 @@ class World:
     def finished(self, ok):
         self.ended = ok
 
+    def foreign_types(self):
+        return ''
+
     # -- the world -------------------------------------------------------------------------------
     def publish_state(self):
         self.mixer.on_state(self.stamp)
