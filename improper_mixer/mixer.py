@@ -26,7 +26,10 @@ Phases (:class:`Phase`; the allowed transitions are :data:`TRANSITIONS`, checked
     RUNNING   --episode over-->     RESETTING | RUNNING (next episode) | FINISHED (iterations reached)
     RUNNING   --reset answered, no state--> RESETTING
     RUNNING   --no controller live-->       STALLED
-    RUNNING, RESETTING, STALLED --lock true or dead-man--> LOCKED
+    RUNNING   --the plant moved without the mixer's command (reset from outside)--> RESETTING
+              (the episode is dropped, not told, and replayed) | PAUSED (a storm of such moves)
+    PAUSED    --PAUSE_S later-->    RESETTING | RUNNING (replayed)
+    RUNNING, RESETTING, STALLED, PAUSED --lock true or dead-man--> LOCKED
     LOCKED    --unlock-->           RESETTING | RUNNING (the interrupted episode is replayed)
     STALLED   --a valid command-->  RESETTING | RUNNING (replayed)
     any but FINISHED --plant timeout, reset failure, wiring error--> FAILED
@@ -66,7 +69,7 @@ from .policy import cumulative, sample_index
 from .rollout import accumulate_return
 from .streams import SELECTION, EpisodeStream
 
-__all__ = ['Phase', 'TRANSITIONS', 'DEPLOY_KEYS', 'InputState', 'Effects', 'Mixer', 'EpisodePlayer', 'RESEND_S',
+__all__ = ['Phase', 'TRANSITIONS', 'DEPLOY_KEYS', 'JUMP_S', 'STORM_MOVES', 'PAUSE_S', 'InputState', 'Effects', 'Mixer', 'EpisodePlayer', 'RESEND_S',
            'WATCHDOG_S', 'OK', 'WARN', 'ERROR', 'command_values', 'command_is_valid', 'numbers_are_valid']
 
 # Lockstep: a forwarded command whose reward has not come after this long is published again
@@ -75,6 +78,11 @@ __all__ = ['Phase', 'TRANSITIONS', 'DEPLOY_KEYS', 'InputState', 'Effects', 'Mixe
 RESEND_S = 1.0
 # The watchdog period (steady clock): the pace of safe commands while locked or stalled.
 WATCHDOG_S = 0.02
+# A state newer than the tick whose reward is awaited, with no reward for this long: the plant was
+# moved from outside (a reset called by someone else). That many moves within the window are a
+# storm: the mixer pauses (safe commands) for PAUSE_S, then replays the episode.
+JUMP_S = 1.0
+STORM_MOVES, STORM_WINDOW_S, PAUSE_S = 3, 10.0, 5.0
 # Selection-stream keys of episodes played without learning (deploy): apart from the learner's.
 DEPLOY_KEYS = 1 << 40
 # Diagnostic levels, as diagnostic_msgs/DiagnosticStatus numbers them.
@@ -90,6 +98,7 @@ class Phase(enum.Enum):
     RUNNING = 'running'       # playing an episode
     LOCKED = 'locked'         # the emergency lock or dead-man holds: safe commands, no learning
     STALLED = 'stalled'       # no controller is live: safe commands, no learning
+    PAUSED = 'paused'         # the plant was moved from outside too often: safe commands, no learning
     FINISHED = 'finished'     # the configured iterations are done
     FAILED = 'failed'         # a fault ended the run (exit code 2 or 3)
 
@@ -98,13 +107,14 @@ _P = Phase
 TRANSITIONS = {
     _P.WAITING: {_P.RESETTING, _P.RUNNING, _P.LOCKED, _P.FINISHED, _P.FAILED},
     _P.RESETTING: {_P.RESETTING, _P.RUNNING, _P.LOCKED, _P.FAILED},
-    _P.RUNNING: {_P.RESETTING, _P.RUNNING, _P.STALLED, _P.LOCKED, _P.FINISHED, _P.FAILED},
+    _P.RUNNING: {_P.RESETTING, _P.RUNNING, _P.STALLED, _P.PAUSED, _P.LOCKED, _P.FINISHED, _P.FAILED},
     _P.STALLED: {_P.RESETTING, _P.RUNNING, _P.LOCKED, _P.FAILED},
+    _P.PAUSED: {_P.RESETTING, _P.RUNNING, _P.LOCKED, _P.FAILED},
     _P.LOCKED: {_P.RESETTING, _P.RUNNING, _P.FAILED},
     _P.FINISHED: set(),
     _P.FAILED: set(),
 }
-_PAUSED = (_P.LOCKED, _P.STALLED)
+_PAUSED = (_P.LOCKED, _P.STALLED, _P.PAUSED)
 
 
 @dataclass
@@ -209,6 +219,10 @@ class Mixer:
         self.forwarded = False
         self.awaiting_reward = False
         self.pending_state = None    # a state that came while the tick's reward was awaited
+        self.pending_t0 = 0
+        self.outside_moves = 0       # times the plant moved without the mixer's command
+        self._moves = []             # steady times of the recent ones (storm detection)
+        self.pause_until = 0
         self.last_state_stamp = -1
         self.answered_stamp = -1     # the newest state stamp a command (forwarded or safe) was sent for
         self.sent = None             # (payload or None for the safe command, stamp) of this tick
@@ -266,7 +280,11 @@ class Mixer:
         elif phase is not Phase.RUNNING or stamp < self.start_stamp or stamp <= self.tick_stamp:
             return  # paused phases answer the newest state with the safe command (on_timer)
         elif self.awaiting_reward:  # the next state overtook this tick's reward: wait for it
+            if self.pending_state is None:
+                self.pending_t0 = self.last_plant_rx
             self.pending_state = stamp
+        elif self.tick_stamp >= 0 and not self.forwarded:
+            self._moved_from_outside('a new state came before the tick was answered')
         else:
             self._begin_tick(stamp)
 
@@ -341,9 +359,10 @@ class Mixer:
             self.start_stamp = -1
         self.last_plant_rx = self.clock()
         self._enter(Phase.RUNNING)
-        if self.pending_state is not None and self.pending_state >= self.start_stamp:
-            s, self.pending_state = self.pending_state, None
+        s, self.pending_state = self.pending_state, None
+        if s is not None and s >= self.start_stamp:  # the episode's first state came before the answer
             self._begin_tick(s)
+        # (an older one is the last state of the previous episode: dropped, never a tick)
 
     def on_terminated(self, terminated: bool) -> None:
         """``terminated_topic``: true ends the episode at the tick in progress (the next reward
@@ -370,6 +389,10 @@ class Mixer:
             # so a paused simulation idles at 50 Hz instead of racing
             if self.lockstep and self.last_state_stamp > self.answered_stamp:
                 self._send_safe(self.last_state_stamp)
+            if phase is Phase.PAUSED and now >= self.pause_until:
+                self.out.log('info', 'pause over: replaying the interrupted episode')
+                self._moves.clear()
+                self._start_episode()
             return
         if phase is Phase.RESETTING:
             if now - self.reset_t0 > cfg.reset_timeout * _NS:
@@ -403,6 +426,8 @@ class Mixer:
             self._fatal(f'the plant sent nothing for {cfg.plant_timeout} s (plant_timeout) while the mixer '
                         f'waited for {what} ({self._plant_silence()}); stopping learning (nothing more is '
                         'forwarded)')
+        elif self.awaiting_reward and self.pending_state is not None and now - self.pending_t0 > JUMP_S * _NS:
+            self._moved_from_outside(f'a newer state came and no reward for the tick within {JUMP_S} s')
         elif self.awaiting_reward and self.pending_state is None and \
                 now - self.sent_t0 > RESEND_S * _NS * (self.resends + 1):
             self.resends += 1
@@ -432,6 +457,25 @@ class Mixer:
         self.out.publish_selected(self.selected, now)
         self.out.forward(inp.latest[1])
         inp.selected += 1
+
+    def _moved_from_outside(self, why: str) -> None:
+        """The plant is not where the episode left it (someone else reset or stepped it): the
+        episode is dropped without telling the learner and replayed; a storm of moves pauses."""
+        now = self.clock()
+        self.outside_moves += 1
+        self._moves = [t for t in self._moves if now - t <= STORM_WINDOW_S * _NS] + [now]
+        if len(self._moves) >= STORM_MOVES:
+            self.out.log('error', f'the plant was moved from outside {len(self._moves)} times within '
+                                  f'{STORM_WINDOW_S:.0f} s (a reset storm?): safe commands, learning paused for '
+                                  f'{PAUSE_S:.0f} s, then the episode is replayed')
+            self._enter(Phase.PAUSED)
+            self.pause_until = now + int(PAUSE_S * _NS)
+            if self.lockstep and self.last_state_stamp > self.answered_stamp:
+                self._send_safe(self.last_state_stamp)
+            return
+        self.out.log('warn', f'the plant moved without the mixer\'s command ({why}; a reset from outside?): '
+                             'the interrupted episode is dropped, not told to the learner, and replayed', 1.0, 'moved')
+        self._start_episode()
 
     def _plant_silence(self) -> str:
         """Which of the ways a plant can look silent this is, for the plant-timeout message."""
@@ -638,7 +682,7 @@ class Mixer:
         cfg = self.cfg
         silent = cfg.lock_timeout is not None and (self.last_lock_rx is None or
                                                   now - self.last_lock_rx > cfg.lock_timeout * _NS)
-        if (self.locked or silent) and self.phase in (Phase.RUNNING, Phase.RESETTING, Phase.STALLED):
+        if (self.locked or silent) and self.phase in (Phase.RUNNING, Phase.RESETTING, Phase.STALLED, Phase.PAUSED):
             why = (f'{cfg.lock_topic} is true' if self.locked else
                    f'nothing on {cfg.lock_topic} for {cfg.lock_timeout} s (dead-man)')
             self.out.log('warn', f'locked ({why}): sending the safe command, learning paused')
@@ -690,6 +734,7 @@ class Mixer:
             'rejected_commands': [inp.rejected for inp in self.inputs],
             'missed_ticks': [inp.missed for inp in self.inputs],
             'safe_commands': self.safe_commands,
+            'outside_moves': self.outside_moves,
             'exit_code': self.exit_code,
         }
 
@@ -722,13 +767,15 @@ class Mixer:
                 ('seconds_since_last', age), ('probability', f'{probs[i]:.4f}')]))
         phase = self.phase
         level = (OK if phase in (Phase.RUNNING, Phase.RESETTING, Phase.FINISHED) else
-                 ERROR if phase in (Phase.STALLED, Phase.FAILED) else WARN)
+                 ERROR if phase in (Phase.STALLED, Phase.FAILED, Phase.PAUSED) else WARN)
         message = {Phase.STALLED: 'stalled: no controller is live, safe command, learning paused',
+                   Phase.PAUSED: 'paused: the plant was moved from outside too often, safe command',
                    Phase.LOCKED: 'locked: safe command, learning paused'}.get(phase, phase.value)
         theta = json.dumps([round(float(x), 6) for x in self.learner.theta])
         rows.append(('mixer: learner', level, message, None, [
             ('iteration', str(self.learner.iteration)), ('episodes', str(self.episodes)),
-            ('ticks', str(self.ticks)), ('safe_commands', str(self.safe_commands)), ('theta', theta),
+            ('ticks', str(self.ticks)), ('safe_commands', str(self.safe_commands)),
+            ('outside_moves', str(self.outside_moves)), ('theta', theta),
             ('mode', 'learning' if self.learning else 'frozen' if self.frozen else 'deploy')]))
         return rows
 

@@ -169,6 +169,12 @@ class World:
                 self.publish_state()
         self.queue.extend(held)
 
+    def outside_reset(self):
+        """Someone else calls the plant's reset: a new state, no reward for the tick in flight."""
+        self.stamp += DT
+        self.resets += 1
+        self.publish_state()
+
     def start(self, run=False):
         """The graph is up; ``run``: play until the mixer is done, else only the first state."""
         self.mixer.start()
@@ -516,3 +522,44 @@ def test_reconfigure_applies_dynamic_settings():
     assert w.mixer.inputs[0].timeout == 2.0 and w.mixer.limit == 0.5
     w.wait(1.0)
     assert all(p[0] == 0 for p in w.forwarded()[-10:])    # c1 answers 1.0 > 0.5: rejected now
+
+
+# -- the plant moved from outside --------------------------------------------------------------------
+def test_reset_from_outside_drops_the_episode_replays_it_and_keeps_learning():
+    w = World(n=2, iterations=2)
+    w.start()                      # the first tick's command is on its way to the plant
+    plan = w.mixer.plan
+    w.outside_reset()              # ... which someone resets meanwhile: the command is now stale
+    w.wait(0.5)
+    assert w.mixer.outside_moves == 0 and w.mixer.awaiting_reward   # the reward may still come
+    w.until(lambda: w.mixer.outside_moves == 1, 0.6)
+    assert any('moved without' in t for _, t in w.logs)
+    assert w.mixer.plan is plan and not w.learner.told        # dropped, not told: replayed
+    assert sum(1 for e in w.effects if e[0] == 'reset') == 2   # the replay starts with its own reset
+    w.until(lambda: w.mixer.done, 20.0)
+    assert w.mixer.phase is Phase.FINISHED and w.result['outside_moves'] == 1
+    assert all(len(t['selections'][0]) == 4 for t in w.learner.told)
+    check_invariants(w)
+
+
+def test_a_state_before_the_tick_was_answered_is_a_move_from_outside():
+    w = World(n=2)
+    w.answer = ['silent', 'silent']
+    w.start()
+    w.outside_reset()
+    assert w.mixer.outside_moves == 1 and w.mixer.phase is Phase.RESETTING
+
+
+def test_reset_storm_pauses_then_resumes():
+    w = World(n=2)
+    w.start()
+    for _ in range(3):
+        w.outside_reset()
+        w.wait(1.1)
+    assert w.mixer.phase is Phase.PAUSED and w.diag('learner')[1] == ERROR
+    n = len(w.forwarded())
+    w.wait(2.0)
+    assert len(w.forwarded()) == n and w.steps[-1][1] is None   # safe commands only
+    w.wait(3.5)
+    assert w.mixer.phase is not Phase.PAUSED and len(w.forwarded()) > n
+    check_invariants(w)

@@ -1,0 +1,49 @@
+"""A reset from outside (``ros2 service call <ns>/plant/reset``) and a reset storm, on the real graph.
+
+The mixer used to wait for the reward of a command whose stamp the reset had made stale and stop
+after plant_timeout (exit 3). Now it notices the plant moved without its command, drops the
+interrupted episode without telling the learner, replays it and keeps learning; a storm of resets
+makes it report and pause (safe commands), not die.
+"""
+from __future__ import annotations
+
+import time
+
+import pytest
+
+rclpy = pytest.importorskip('rclpy')
+
+from test_faults_harness import Graph, Probe, read_json  # noqa: E402
+
+
+def test_outside_reset_and_reset_storm_do_not_end_the_run(ros_domain, tmp_path):
+    from std_srvs.srv import Trigger
+    g = Graph(tmp_path, ros_domain, 'queues-equal')
+    names = g.sc.controller_names
+    probe = Probe(ros_domain, g.ns, names)
+    rogue = probe.node.create_client(Trigger, 'plant/reset')
+    try:
+        g.start_all(skip=('mixer',))
+        mixer = g.start_observed(probe, estimator='score', episodes=2, learning_rate=0.01, iterations=12,
+                                 plant_timeout=10.0, result_path=str(tmp_path / 'mixer_result.json'))
+        probe.wait_for(lambda: len(probe.selected) > 40, 60, 'the mixer to start learning', g)
+        assert rogue.wait_for_service(20)
+        rogue.call_async(Trigger.Request())   # once, like `ros2 service call`
+        probe.wait_for(lambda: int((probe.diag('mixer: learner') or (0, '', {}))[2].get('outside_moves', 0)) >= 1,
+                       30, 'the mixer to notice the outside reset', g)
+        assert mixer.alive()
+        # a storm: a reset every 50 ms until the mixer pauses
+        deadline = time.monotonic() + 60
+        while not (probe.diag('mixer: learner') or (0, ''))[1].startswith('paused'):
+            assert time.monotonic() < deadline, 'the mixer never paused under a reset storm'
+            assert mixer.alive(), g.logs()
+            rogue.call_async(Trigger.Request())
+            time.sleep(0.05)
+        rc = mixer.wait(120)   # the storm is over: it resumes and finishes
+    finally:
+        g.stop()
+        probe.close()
+    assert rc == 0, g.logs()
+    result = read_json(tmp_path / 'mixer_result.json')
+    assert result['iterations'] == 12 and result['outside_moves'] >= 3
+    assert 'reset storm' in mixer.log()
