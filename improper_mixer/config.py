@@ -89,6 +89,8 @@ MIXER_PARAMETERS = (
     _p('executor', 'events', 'rclpy executor: events or single'),
     _p('wait_for_observers', 0, 'start only when this many subscribers hear ~/selected (a recorder)',
        range=(0, 1 << 31)),
+    _p('exclusive_inputs', True, 'an input with more than one publisher is an intrusion: ERROR, and (true) none of '
+       'its commands is forwarded while it lasts (rclpy cannot tell which publisher sent a message)'),
     _p('learning', True, 'update theta from episode returns; false: mix with the current theta (deploy)', True),
     _p('theta', None, 'initial theta, one per controller (unset: theta0 for every one)'),
     _p('on_finish', 'stop', 'after iterations: stop (the node exits) or freeze (keep mixing, learning off)'),
@@ -146,6 +148,7 @@ class MixerConfig:
     wait_for_observers: int = MIXER_DEFAULTS['wait_for_observers']
     learning: bool = True
     on_finish: str = 'stop'
+    exclusive_inputs: bool = True
 
     @property
     def lockstep(self) -> bool:
@@ -204,7 +207,7 @@ class MixerConfig:
             command_limit=command_limit or None, lock_topic=str(p['lock_topic']) or None,
             lock_timeout=lock_timeout or None, plant_timeout=_number(p, 'plant_timeout', positive=True),
             executor=str(p['executor']), wait_for_observers=_integer(p, 'wait_for_observers', zero_ok=True),
-            learning=p['learning'], on_finish=p['on_finish'],
+            learning=p['learning'], on_finish=p['on_finish'], exclusive_inputs=bool(p['exclusive_inputs']),
         )
         if cfg.resume and not cfg.checkpoint_path:
             raise ValueError("parameter 'resume' is true but 'checkpoint_path' is empty")

@@ -138,9 +138,13 @@ class InputState:
     last_rx_node: int | None = None
     reject_reason: str = ''
     masked: bool = False
+    publishers: int = 1      # matched publishers when its latest command came
+    intruded: int = 0        # commands that came while it had more than one publisher
 
     def status(self, now: int) -> tuple:
         """(level, message) for /diagnostics."""
+        if self.publishers > 1:
+            return ERROR, f'{self.publishers} publishers on {self.topic}: another node publishes as this controller'
         if self.masked:
             return ERROR, 'masked: missed its tick deadline'
         if self.reject_reason:
@@ -288,12 +292,29 @@ class Mixer:
         else:
             self._begin_tick(stamp)
 
-    def on_command(self, i: int, stamp: int, numbers, payload) -> None:
+    def on_command(self, i: int, stamp: int, numbers, payload, publishers: int = 1) -> None:
         """Input ``i`` sent a command for the state stamped ``stamp``: ``numbers`` are its floats
-        (validated here), ``payload`` what to forward (its bytes)."""
+        (validated here), ``payload`` what to forward (its bytes), ``publishers`` how many
+        publishers its topic had matched when it came (more than one: an intrusion)."""
         inp = self.inputs[i]
-        ok, reason = numbers_are_valid(numbers, self.limit)
-        if not ok:
+        publishers = max(1, publishers)   # 0: its publisher left after sending (a queued message)
+        if publishers != inp.publishers:
+            if publishers > 1:
+                self.out.log('error', f'{publishers} publishers on {inp.topic}, the input of {inp.name!r}: another '
+                                      'node publishes as this controller'
+                                      + ('; its commands are not forwarded while this lasts'
+                                         if self.cfg.exclusive_inputs else ''))
+            else:
+                self.out.log('info', f'{inp.topic} has one publisher again')
+            inp.publishers = publishers
+        if publishers > 1 and self.cfg.exclusive_inputs:
+            ok, reason = False, None   # which publisher sent it is unknown: never forwarded
+            inp.intruded += 1
+        else:
+            ok, reason = numbers_are_valid(numbers, self.limit)
+        if reason is None:
+            inp.latest = (stamp, None)
+        elif not ok:
             inp.rejected += 1
             inp.reject_reason = reason
             self.out.log('warn', f'rejected a command of {inp.name!r}: {reason}', 1.0, f'rejected {i}')
@@ -733,6 +754,7 @@ class Mixer:
             'selection_counts': [inp.selected for inp in self.inputs],
             'rejected_commands': [inp.rejected for inp in self.inputs],
             'missed_ticks': [inp.missed for inp in self.inputs],
+            'intruded_commands': [inp.intruded for inp in self.inputs],
             'safe_commands': self.safe_commands,
             'outside_moves': self.outside_moves,
             'exit_code': self.exit_code,
@@ -764,6 +786,7 @@ class Mixer:
             rows.append((f'mixer: {inp.name}', level, message, inp.topic, [
                 ('received', str(inp.received)), ('selected', str(inp.selected)),
                 ('rejected', str(inp.rejected)), ('missed_ticks', str(inp.missed)),
+                ('publishers', str(inp.publishers)), ('intruded', str(inp.intruded)),
                 ('seconds_since_last', age), ('probability', f'{probs[i]:.4f}')]))
         phase = self.phase
         level = (OK if phase in (Phase.RUNNING, Phase.RESETTING, Phase.FINISHED) else

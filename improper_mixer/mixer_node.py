@@ -109,8 +109,9 @@ class MixerNode(Node):
                                      lambda msg: mixer.on_reward(None, float(msg.data), False), STREAM_QOS)
         if cfg.terminated_topic:
             self.create_subscription(Bool, cfg.terminated_topic, lambda msg: mixer.on_terminated(msg.data), STREAM_QOS)
-        for i, inp in enumerate(cfg.inputs):
+        self._input_subs = [
             self.create_subscription(self.command_cls, inp.topic, partial(self._on_command, i), STREAM_QOS, raw=True)
+            for i, inp in enumerate(cfg.inputs)]
         if cfg.lock_topic:
             self.create_subscription(Bool, cfg.lock_topic, lambda msg: mixer.on_lock(msg.data), 10)
         self.reset_client = self.create_client(Trigger, cfg.reset_service) if cfg.reset_service else None
@@ -230,7 +231,9 @@ class MixerNode(Node):
     # -- inputs: messages -> events --------------------------------------------------------------
     def _on_command(self, i, buf):
         stamp, numbers = self._command_numbers(buf)
-        self.mixer.on_command(i, stamp, numbers, buf)
+        # matched publishers now: rclpy's message info names no publisher, so a second one on the
+        # topic makes every message of it suspect (exclusive_inputs)
+        self.mixer.on_command(i, stamp, numbers, buf, self._input_subs[i].get_publisher_count())
 
     def _on_reward(self, buf):
         stamp, position, _, _ = parse_joint_state(buf)

@@ -71,6 +71,7 @@ class World:
         self.resets = 0
         self.steps = []             # (stamp, payload) of every command the plant stepped on
         self.answer = ['ok'] * n    # per controller: ok | silent | nan
+        self.publishers = [1] * n   # matched publishers on each input topic
         self.reset_mode = 'ok'      # ok | refuse | silent | no_state
         self.plant_alive = True
         self.drop_next_command = False
@@ -131,7 +132,7 @@ class World:
         self.mixer.on_state(self.stamp)
         for i, how in enumerate(self.answer):
             if how == 'ok':
-                self.mixer.on_command(i, self.stamp, [float(i)], (i, self.stamp))
+                self.mixer.on_command(i, self.stamp, [float(i)], (i, self.stamp), self.publishers[i])
             elif how == 'nan':
                 self.mixer.on_command(i, self.stamp, [math.nan], ('nan', self.stamp))
 
@@ -563,3 +564,27 @@ def test_reset_storm_pauses_then_resumes():
     w.wait(3.5)
     assert w.mixer.phase is not Phase.PAUSED and len(w.forwarded()) > n
     check_invariants(w)
+
+
+def test_an_input_with_a_second_publisher_is_not_forwarded_while_it_lasts():
+    w = World(n=2)
+    w.start()
+    w.wait(0.2)
+    w.publishers[0] = 2            # a rogue publishes on c0's topic too
+    n = len(w.forwarded())
+    w.wait(1.0)
+    assert all(p[0] == 1 for p in w.forwarded()[n:]) and len(w.forwarded()) > n
+    assert w.diag('c0')[1] == ERROR and '2 publishers' in w.diag('c0')[2]
+    assert w.mixer.inputs[0].intruded > 0 and any('another node publishes' in t for _, t in w.logs)
+    w.publishers[0] = 1
+    w.wait(1.0)
+    assert any(p[0] == 0 for p in w.forwarded()[n:]) and w.diag('c0')[1] == OK
+    check_invariants(w)
+
+
+def test_with_exclusive_inputs_false_a_second_publisher_is_reported_only():
+    w = World(n=2, exclusive_inputs=False)
+    w.start()
+    w.publishers[0] = 2
+    w.wait(1.0)
+    assert any(p[0] == 0 for p in w.forwarded()) and w.diag('c0')[1] == ERROR

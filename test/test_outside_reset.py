@@ -47,3 +47,47 @@ def test_outside_reset_and_reset_storm_do_not_end_the_run(ros_domain, tmp_path):
     result = read_json(tmp_path / 'mixer_result.json')
     assert result['iterations'] == 12 and result['outside_moves'] >= 3
     assert 'reset storm' in mixer.log()
+
+
+def test_second_publisher_on_a_controller_topic_is_never_forwarded(ros_domain, tmp_path):
+    """A rogue publishing [0, 1] on always_q1/command, stamped like every state (always_q1 itself
+    answers [1, 0]): none of always_q1's ticks forwards [0, 1], and /diagnostics says ERROR."""
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    from improper_mixer.ros_util import STREAM_QOS
+    from test_faults_harness import Ticks
+    g = Graph(tmp_path, ros_domain, 'queues-equal')
+    names = g.sc.controller_names                 # always_q1, always_q2
+    probe = Probe(ros_domain, g.ns, names)
+    rogue = Node('rogue', namespace=g.ns, context=probe.ctx)
+    pub = rogue.create_publisher(JointState, 'always_q1/command', STREAM_QOS)
+    active = {'on': False}
+
+    def answer(msg):
+        if active['on']:
+            pub.publish(JointState(header=msg.header, name=['queue_1', 'queue_2'], position=[0.0, 1.0]))
+    rogue.create_subscription(JointState, 'plant/state', answer, STREAM_QOS)
+    probe.add_node(rogue)
+    try:
+        g.start_all(skip=('mixer',))
+        mixer = g.start_observed(probe, estimator='score', episodes=2, learning_rate=0.01, iterations=0,
+                                 result_path=str(tmp_path / 'mixer_result.json'))
+        probe.wait_for(lambda: len(probe.selected) > 40, 60, 'the mixer to start learning', g)
+        active['on'] = True
+        probe.wait_for(lambda: (probe.diag('mixer: always_q1') or (0,))[0] == 2, 30,
+                       '/diagnostics: always_q1 ERROR', g)
+        n = len(probe.selected)
+        probe.wait_for(lambda: len(probe.selected) > n + 200, 60, '200 more ticks with the rogue', g)
+        mixer.signal(2)   # SIGINT: a clean stop writes the result
+        assert mixer.wait(60) == 0, g.logs()
+    finally:
+        g.stop()
+        probe.close()
+    assert 'another node publishes as this controller' in mixer.log()
+    ticks = Ticks(probe, names)
+    rogue_forwarded = [s for s, f in ticks.forwarded.items()
+                       if ticks.selections.get(s, [None])[-1] == 'always_q1' and f[0][1] == (0.0, 1.0)]
+    assert not rogue_forwarded, rogue_forwarded[:5]
+    result = read_json(tmp_path / 'mixer_result.json')
+    assert result['intruded_commands'][0] > 100
