@@ -225,6 +225,8 @@ class Mixer:
         self.pending_state = None    # a state that came while the tick's reward was awaited
         self.pending_t0 = 0
         self.outside_moves = 0       # times the plant moved without the mixer's command
+        self.bad_rewards = 0         # non-finite rewards (their episodes were replayed)
+        self.stall_t0 = 0
         self._moves = []             # steady times of the recent ones (storm detection)
         self.pause_until = 0
         self.last_state_stamp = -1
@@ -296,6 +298,8 @@ class Mixer:
         """Input ``i`` sent a command for the state stamped ``stamp``: ``numbers`` are its floats
         (validated here), ``payload`` what to forward (its bytes), ``publishers`` how many
         publishers its topic had matched when it came (more than one: an intrusion)."""
+        if self.done:
+            return
         inp = self.inputs[i]
         publishers = max(1, publishers)   # 0: its publisher left after sending (a queued message)
         if publishers != inp.publishers:
@@ -351,6 +355,12 @@ class Mixer:
         if self.phase is not Phase.RUNNING or not self.awaiting_reward or \
                 (stamp is not None and stamp != self.tick_stamp):
             self.rewards_unmatched += 1
+            return
+        if not math.isfinite(reward):
+            self.bad_rewards += 1
+            self.out.log('error', f'the plant sent a non-finite reward ({reward}) for tick {self.tick_stamp}: '
+                                  'the episode is dropped, not told to the learner, and replayed', 1.0, 'bad reward')
+            self._start_episode()
             return
         self.awaiting_reward = False
         self.terminate_next = False
@@ -410,6 +420,12 @@ class Mixer:
             # so a paused simulation idles at 50 Hz instead of racing
             if self.lockstep and self.last_state_stamp > self.answered_stamp:
                 self._send_safe(self.last_state_stamp)
+            if phase is Phase.STALLED and all(inp.reject_reason for inp in self.inputs) and \
+                    now - self.stall_t0 > cfg.plant_timeout * _NS:
+                reasons = '; '.join(f'{inp.name}: {inp.reject_reason}' for inp in self.inputs)
+                self._fatal(f'every controller\'s commands are rejected ({reasons}) for {cfg.plant_timeout} s: '
+                            f'check command_limit ({cfg.command_limit}) and the controllers; stopping', code=2)
+                return
             if phase is Phase.PAUSED and now >= self.pause_until:
                 self.out.log('info', 'pause over: replaying the interrupted episode')
                 self._moves.clear()
@@ -616,6 +632,7 @@ class Mixer:
         self.out.log('error', f'no controller is live (masked: {masked}, rejected this tick: {rejected}): '
                               'sending the safe command, learning paused until one is back')
         self._enter(Phase.STALLED)
+        self.stall_t0 = self.clock()
         self._send_safe(self.tick_stamp)
 
     def _send_safe(self, stamp: int) -> None:
@@ -651,7 +668,12 @@ class Mixer:
         if not self.episode_learns:   # played without learning, or learning was switched off in it
             self._start_episode()
             return
-        record = self.player.tell(self.learner)
+        try:
+            record = self.player.tell(self.learner)
+        except ValueError as exc:   # a non-finite gradient or theta: the learner keeps its theta
+            self._fatal(f'the learner refused the update ({exc}); theta kept at '
+                        f'{np.array2string(np.asarray(self.learner.theta), precision=4)}; stopping')
+            return
         self.plan = None
         if record is not None:
             self.out.publish_probabilities(self.learner.probabilities)
@@ -757,6 +779,7 @@ class Mixer:
             'intruded_commands': [inp.intruded for inp in self.inputs],
             'safe_commands': self.safe_commands,
             'outside_moves': self.outside_moves,
+            'bad_rewards': self.bad_rewards,
             'exit_code': self.exit_code,
         }
 

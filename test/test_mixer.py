@@ -588,3 +588,32 @@ def test_with_exclusive_inputs_false_a_second_publisher_is_reported_only():
     w.publishers[0] = 2
     w.wait(1.0)
     assert any(p[0] == 0 for p in w.forwarded()) and w.diag('c0')[1] == ERROR
+
+
+def test_a_command_limit_that_rejects_everything_ends_the_run_with_exit_code_2():
+    w = World(n=2, command_limit=1e-3, plant_timeout=2.0)   # c1 answers 1.0; c0 answers 0.0 ...
+    w.answer[0] = 'nan'                                      # ... and NaN: nothing is valid
+    w.start()
+    w.wait(1.5)
+    assert w.mixer.phase is Phase.STALLED
+    w.wait(1.0)
+    assert w.mixer.phase is Phase.FAILED and w.mixer.exit_code == 2
+    assert 'command_limit' in w.logs[-1][1] and 'rejected' in w.logs[-1][1]
+
+
+def test_non_finite_reward_drops_the_episode_and_a_refused_update_ends_the_run():
+    w = World(n=2)
+    w.start()
+    w.mixer.on_reward(w.mixer.tick_stamp, math.nan, False)
+    assert w.mixer.bad_rewards == 1 and w.mixer.phase is Phase.RESETTING and not w.learner.told
+
+    class Refusing(SpyLearner):
+        def tell(self, returns, **kw):
+            raise ValueError('non-finite gradient')
+    w2 = World(n=2)
+    w2.learner = Refusing(w2.cfg.learner.build(2))
+    w2.mixer.learner = w2.learner
+    w2.start()
+    w2.wait(1.0)
+    assert w2.mixer.phase is Phase.FAILED and w2.mixer.exit_code == 3 and w2.ended is False
+    assert 'refused the update (non-finite gradient); theta kept' in w2.logs[-1][1]
