@@ -33,3 +33,17 @@ exec "$root/install/improper_mixer/lib/improper_mixer/$cmd" "\$@"
 WRAP
   chmod +x ".venv/bin/$cmd"
 done
+# Foxglove's own bag reader (test_bag_foxglove.py): its npm dependencies, installed once into
+# build/foxglove-read. Needs node and npm; skipped (with a note) without them or without the tool.
+foxglove_src="${FOXGLOVE_READ_SRC:-$root/../shared/tools/foxglove-read}"
+if [ -d "$foxglove_src" ] && [ ! -d build/foxglove-read/node_modules ]; then
+  if command -v npm >/dev/null 2>&1; then
+    rm -rf build/foxglove-read
+    cp -r "$foxglove_src" build/foxglove-read
+    chmod -R u+w build/foxglove-read
+    (cd build/foxglove-read && npm install --silent --no-audit --no-fund) \
+      || { rm -rf build/foxglove-read/node_modules; echo "npm install of foxglove-read failed" >&2; exit 1; }
+  else
+    echo "setup: npm not found: Foxglove's reader (build/foxglove-read) not installed" >&2
+  fi
+fi

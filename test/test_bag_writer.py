@@ -161,9 +161,9 @@ def test_message_definition_has_all_dependencies():
     text = message_definition('diagnostic_msgs/msg/DiagnosticArray')
     sections = text.split('\n' + '=' * 80 + '\n')
     heads = [s.split('\n', 1)[0] for s in sections[1:]]
-    assert heads == ['MSG: diagnostic_msgs/msg/DiagnosticStatus',
-                     'MSG: diagnostic_msgs/msg/KeyValue', 'MSG: std_msgs/msg/Header',
-                     'MSG: builtin_interfaces/msg/Time']
+    assert heads == ['MSG: diagnostic_msgs/DiagnosticStatus',
+                     'MSG: diagnostic_msgs/KeyValue', 'MSG: std_msgs/Header',
+                     'MSG: builtin_interfaces/Time']
     share = pathlib.Path(sys.prefix) / 'share'
     assert sections[0] == (share / 'diagnostic_msgs/msg/DiagnosticArray.msg').read_text()
     assert sections[4].split('\n', 1)[1] == (share / 'builtin_interfaces/msg/Time.msg').read_text()
@@ -173,6 +173,31 @@ def test_message_definition_has_all_dependencies():
         message_definition('String')
     with pytest.raises(ValueError, match='no definition'):
         message_definition('nonexistent_msgs/msg/Thing')
+
+
+def test_dependency_names_follow_the_rosbag2_writer():
+    """``MSG:`` names are the types as the fields write them; no package means the parent's."""
+    from improper_mixer.bag.writer import dependency_name, upgrade_definition
+    assert dependency_name('std_msgs/Header', 'sensor_msgs') == 'std_msgs/Header'
+    assert dependency_name('Header', 'std_msgs') == 'std_msgs/Header'
+    assert dependency_name('MultiArrayLayout', 'std_msgs') == 'std_msgs/MultiArrayLayout'
+    assert dependency_name('builtin_interfaces/Time', 'std_msgs') == 'builtin_interfaces/Time'
+    heads = [line for line in message_definition('std_msgs/msg/Float64MultiArray').splitlines()
+             if line.startswith('MSG: ')]
+    assert heads == ['MSG: std_msgs/MultiArrayLayout', 'MSG: std_msgs/MultiArrayDimension']
+    for type_name in ('sensor_msgs/msg/JointState', 'diagnostic_msgs/msg/DiagnosticArray',
+                      'geometry_msgs/msg/WrenchStamped', 'rosgraph_msgs/msg/Clock'):
+        text = message_definition(type_name)
+        heads = [line[5:] for line in text.splitlines() if line.startswith('MSG: ')]
+        assert heads and not any('/msg/' in h for h in heads), heads
+        # a bag of the old writer (MSG: pkg/msg/Type) is upgraded to exactly the new text
+        old = text
+        for head in heads:
+            pkg, typ = head.split('/')
+            old = old.replace(f'MSG: {head}\n', f'MSG: {pkg}/msg/{typ}\n')
+        assert old != text and upgrade_definition(old, type_name) == text
+        assert upgrade_definition(text, type_name) == text
+    assert upgrade_definition('string data\n', 'std_msgs/msg/String') == 'string data\n'
 
 
 @pytest.mark.parametrize('compression', ['zstd', 'lz4', 'none'])

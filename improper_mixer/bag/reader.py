@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import os
 import pathlib
 import struct
 from typing import Any, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple
@@ -22,7 +23,8 @@ from mcap.stream_reader import breakup_chunk
 
 __all__ = [
     'RecordScanner', 'RecordedMessage', 'TopicInfo', 'BagInfo', 'resolve_bag', 'bag_info',
-    'read_messages', 'match_topics', 'METADATA_FILE', 'RUN_METADATA', 'ROSBAG2_METADATA',
+    'read_messages', 'match_topics', 'lock_holder', 'METADATA_FILE', 'RUN_METADATA',
+    'ROSBAG2_METADATA', 'LOCK_FILE',
 ]
 
 METADATA_FILE = 'metadata.yaml'
@@ -44,25 +46,38 @@ class RecordScanner:
     path : path
         An ``.mcap`` file.
 
+    skip_corrupt : bool
+        Instead of raising on a corrupt record or chunk (CRC mismatch, undecodable
+        compression), note it in :attr:`corrupt` and go on with the next record.
+
     Raises
     ------
     ValueError
         The file is not MCAP, or a *complete* record cannot be decoded (corruption rather than
-        truncation; the offset is in the message).
+        truncation; the offset is in the message), unless ``skip_corrupt``.
     """
 
     _READERS = {Opcode.HEADER: Header.read, Opcode.SCHEMA: Schema.read,
                 Opcode.CHANNEL: Channel.read, Opcode.METADATA: Metadata.read,
                 Opcode.CHUNK: Chunk.read, Opcode.FOOTER: Footer.read}
 
-    def __init__(self, path):
+    def __init__(self, path, *, skip_corrupt: bool = False):
         self.path = pathlib.Path(path)
         self.truncated = False
         self.end_offset = 0
+        self.skip_corrupt = skip_corrupt
+        self.corrupt: List[str] = []
+        self.header_seen = False
 
     def __iter__(self) -> Iterator[Any]:
         with open(self.path, 'rb') as stream:
-            if stream.read(8) != MAGIC:
+            magic = stream.read(8)
+            if magic != MAGIC:
+                if not magic:
+                    raise ValueError(f'{self.path} is empty (0 bytes): not an MCAP file')
+                if MAGIC.startswith(magic):
+                    raise ValueError(f'{self.path} is cut at {len(magic)} bytes, inside the '
+                                     f'MCAP magic: nothing to recover')
                 raise ValueError(f'{self.path} is not an MCAP file (bad magic)')
             while True:
                 offset = stream.tell()
@@ -76,19 +91,26 @@ class RecordScanner:
                 self.end_offset = stream.tell()
                 if opcode in (Opcode.DATA_END, Opcode.FOOTER):
                     return
-                if opcode == Opcode.MESSAGE:
-                    yield self._decode(offset, Message.read, body, length)
-                elif opcode in self._READERS:
-                    record = self._decode(offset, self._READERS[opcode], body)
-                    if isinstance(record, Chunk):
-                        try:
-                            inner = breakup_chunk(record, validate_crc=True)
-                        except Exception as exc:
-                            raise ValueError(f'{self.path}: chunk at byte {offset} is corrupt '
-                                             f'({exc})') from None
-                        yield from inner
-                    else:
-                        yield record
+                try:
+                    if opcode == Opcode.MESSAGE:
+                        yield self._decode(offset, Message.read, body, length)
+                    elif opcode in self._READERS:
+                        record = self._decode(offset, self._READERS[opcode], body)
+                        if isinstance(record, Chunk):
+                            try:
+                                inner = breakup_chunk(record, validate_crc=True)
+                            except Exception as exc:
+                                raise ValueError(f'{self.path}: chunk at byte {offset} is '
+                                                 f'corrupt ({exc})') from None
+                            yield from inner
+                        else:
+                            if isinstance(record, Header):
+                                self.header_seen = True
+                            yield record
+                except ValueError as exc:
+                    if not self.skip_corrupt:
+                        raise
+                    self.corrupt.append(str(exc))
         self.truncated = True
 
     def _decode(self, offset, read, body, *extra):
@@ -96,6 +118,36 @@ class RecordScanner:
             return read(ReadDataStream(io.BytesIO(body)), *extra)
         except Exception as exc:
             raise ValueError(f'{self.path}: record at byte {offset} is corrupt ({exc})') from None
+
+
+LOCK_FILE = '.recording.lock'
+
+
+def lock_holder(directory) -> Optional[int]:
+    """The pid of the process writing a bag directory (holding its lock), else None.
+
+    A :class:`~improper_mixer.bag.writer.BagWriter` holds ``fcntl.flock`` on
+    ``<directory>/.recording.lock`` (which holds its pid) while it is open; the kernel releases
+    it when the process exits, also on SIGKILL, so a stale file of a killed writer is not held.
+    """
+    import fcntl
+    path = pathlib.Path(directory) / LOCK_FILE
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                return int(os.read(fd, 32).decode().strip() or 0) or -1
+            except ValueError:
+                return -1
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
 
 
 def is_finished(path) -> bool:
@@ -158,13 +210,20 @@ def _iter_file(path: pathlib.Path, topics: Optional[Sequence[str]]) -> Iterator[
     wanted = None if topics is None else set(topics)
     if is_finished(path):
         with open(path, 'rb') as stream:
-            reader = SeekingReader(stream)
-            for schema, channel, msg in reader.iter_messages(
-                    topics=None if wanted is None else sorted(wanted), log_time_order=True):
+            reader = SeekingReader(stream, validate_crcs=True)
+            messages = reader.iter_messages(
+                topics=None if wanted is None else sorted(wanted), log_time_order=True)
+            while True:
+                try:
+                    schema, channel, msg = next(messages)
+                except StopIteration:
+                    return
+                except Exception as exc:  # noqa: BLE001 - zstd/lz4/CRC/record errors alike
+                    raise ValueError(f'{path} is corrupt ({type(exc).__name__}: {exc}); '
+                                     f'`improper-mixer-bag info` lists the damage') from None
                 yield RecordedMessage(channel.topic, schema.name if schema else '',
                                       bytes(msg.data), msg.log_time, msg.publish_time,
                                       msg.sequence)
-        return
     schemas: Dict[int, Schema] = {}
     channels: Dict[int, Channel] = {}
     found = []
@@ -249,6 +308,7 @@ class BagInfo:
     topics: List[TopicInfo]
     custom_data: Dict[str, str]
     finished: bool
+    problems: List[str] = dataclasses.field(default_factory=list)
 
     @property
     def duration_ns(self) -> int:
@@ -281,12 +341,15 @@ def _qos_list(value) -> List[Dict[str, Any]]:
     return list(value or [])
 
 
-def _file_summary(file: pathlib.Path):
-    """(schemas, channels, counts by channel id, start, end, metadata records) of one file.
+def _file_summary(file: pathlib.Path, verify: bool = False):
+    """(schemas, channels, counts by channel id, start, end, metadata records, total,
+    problems) of one file.
 
-    Uses the MCAP summary of a finished file, else scans the records.
+    Uses the MCAP summary of a finished file, else (or with ``verify``) scans every record,
+    checking the chunks' CRCs; ``problems`` lists what is damaged (with ``verify``: a file that
+    is not MCAP or corrupt records, counted as holding no message).
     """
-    if is_finished(file):
+    if is_finished(file) and not verify:
         try:
             with open(file, 'rb') as stream:
                 reader = SeekingReader(stream)
@@ -296,7 +359,7 @@ def _file_summary(file: pathlib.Path):
                     return (summary.schemas, summary.channels,
                             dict(stats.channel_message_counts), stats.message_start_time,
                             stats.message_end_time, list(reader.iter_metadata()),
-                            stats.message_count)
+                            stats.message_count, [])
         except Exception:  # noqa: BLE001 - fall back to scanning
             pass
     schemas: Dict[int, Schema] = {}
@@ -304,28 +367,38 @@ def _file_summary(file: pathlib.Path):
     counts: Dict[int, int] = {}
     metadata = []
     start, end, total = None, None, 0
-    for record in RecordScanner(file):
-        if isinstance(record, Schema):
-            schemas[record.id] = record
-        elif isinstance(record, Channel):
-            channels[record.id] = record
-        elif isinstance(record, Message) and record.channel_id in channels:
-            counts[record.channel_id] = counts.get(record.channel_id, 0) + 1
-            total += 1
-            start = record.log_time if start is None else min(start, record.log_time)
-            end = record.log_time if end is None else max(end, record.log_time)
-        elif isinstance(record, Metadata):
-            metadata.append(record)
-    return schemas, channels, counts, start or 0, end or 0, metadata, total
+    scanner = RecordScanner(file, skip_corrupt=verify)
+    try:
+        for record in scanner:
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message) and record.channel_id in channels:
+                counts[record.channel_id] = counts.get(record.channel_id, 0) + 1
+                total += 1
+                start = record.log_time if start is None else min(start, record.log_time)
+                end = record.log_time if end is None else max(end, record.log_time)
+            elif isinstance(record, Metadata):
+                metadata.append(record)
+    except ValueError as exc:  # not MCAP at all (bad magic): raised even with skip_corrupt
+        if not verify:
+            raise
+        return {}, {}, {}, 0, 0, [], 0, [str(exc)]
+    return schemas, channels, counts, start or 0, end or 0, metadata, total, scanner.corrupt
 
 
-def _info_from_files(path: pathlib.Path, files: List[pathlib.Path]) -> BagInfo:
+def _info_from_files(path: pathlib.Path, files: List[pathlib.Path],
+                     verify: bool = False) -> BagInfo:
     topics: Dict[str, TopicInfo] = {}
+    problems: List[str] = []
     custom: Dict[str, str] = {}
     distro = ''
     start, end, count = None, None, 0
     for file in files:
-        schemas, channels, counts, f_start, f_end, metadata, total = _file_summary(file)
+        schemas, channels, counts, f_start, f_end, metadata, total, bad = _file_summary(
+            file, verify)
+        problems += bad
         for cid, channel in sorted(channels.items()):
             schema = schemas.get(channel.schema_id)
             info = topics.setdefault(channel.topic, TopicInfo(
@@ -347,10 +420,10 @@ def _info_from_files(path: pathlib.Path, files: List[pathlib.Path]) -> BagInfo:
                     pass
     return BagInfo(path, files, sum(f.stat().st_size for f in files), 'mcap', distro or '',
                    start or 0, end or 0, count, list(topics.values()), custom,
-                   all(is_finished(f) for f in files))
+                   all(is_finished(f) for f in files), problems)
 
 
-def bag_info(path, *, from_files: bool = False) -> BagInfo:
+def bag_info(path, *, from_files: bool = False, verify: bool = False) -> BagInfo:
     """Summary of a bag: from ``metadata.yaml`` for a directory, else by reading the MCAP.
 
     Parameters
@@ -359,10 +432,13 @@ def bag_info(path, *, from_files: bool = False) -> BagInfo:
         Bag directory or ``.mcap`` file.
     from_files : bool
         Ignore ``metadata.yaml`` and count what the MCAP files really hold.
+    verify : bool
+        With ``from_files``: read every record and chunk (CRCs checked) instead of trusting a
+        finished file's summary; damage goes into :attr:`BagInfo.problems` instead of raising.
     """
     directory, files = resolve_bag(path)
     if directory is not None and not from_files:
         info = _info_from_metadata(directory, files)
         if info is not None:
             return info
-    return _info_from_files(directory or pathlib.Path(path), files)
+    return _info_from_files(directory or pathlib.Path(path), files, verify)

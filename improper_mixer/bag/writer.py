@@ -5,7 +5,8 @@ the directory's basename, as ``ros2 bag record -s mcap`` writes it:
 
 * MCAP profile ``ros2``; one schema per type with encoding ``ros2msg`` whose text is the type's
   ``.msg`` file followed by every nested dependency, each after a line of 80 ``=`` and
-  ``MSG: pkg/msg/Type`` (what rosbag2_storage_mcap writes); message encoding ``cdr``: the
+  ``MSG: pkg/Type``, the type as the field writes it (what rosbag2's writer emits and
+  Foxglove's parser requires, :func:`dependency_name`); message encoding ``cdr``: the
   payload of a raw subscription, or :func:`serialize` of a message (not the bare
   ``serialize_message`` buffer, see there).
 * each channel carries the metadata ``offered_qos_profiles`` (a YAML list) and
@@ -36,11 +37,12 @@ import yaml
 from mcap.records import Channel, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from .reader import (METADATA_FILE, ROSBAG2_METADATA, RUN_METADATA, RecordScanner, is_finished,
-                     resolve_bag)
+from .reader import (LOCK_FILE, METADATA_FILE, ROSBAG2_METADATA, RUN_METADATA, RecordScanner,
+                     is_finished, lock_holder, resolve_bag)
 
 __all__ = [
-    'BagWriter', 'reindex', 'serialize', 'message_definition', 'qos_to_dicts',
+    'BagWriter', 'BagBusyError', 'reindex', 'serialize', 'message_definition', 'dependency_name',
+    'upgrade_definition', 'qos_to_dicts',
     'metadata_document', 'DEFAULT_CHUNK_SIZE', 'RUN_METADATA', 'COMPRESSIONS',
 ]
 
@@ -82,9 +84,40 @@ def _msg_file(pkg: str, typ: str) -> pathlib.Path:
                      f'share/{pkg}/msg of the ament prefixes (is the package installed?)')
 
 
-def _dependencies(text: str, pkg: str) -> List[str]:
-    """Non-primitive field types of a ``.msg`` text, as sorted ``pkg/msg/Type`` names."""
-    deps = set()
+def dependency_name(field_type: str, parent_package: str) -> str:
+    """The name a schema gives a field's nested type, as rosbag2's writer does.
+
+    rosbag2_cpp (``LocalMessageDefinitionSource``) heads each dependency with ``MSG: <name>``
+    where ``<name>`` is the type exactly as the field writes it (``std_msgs/Header``), a type
+    without a package taking the parent's (``Header`` inside ``std_msgs`` is
+    ``std_msgs/Header``). Foxglove's parser (``@foxglove/rosmsg``) looks the fields' types up
+    by these names exactly, so ``MSG: std_msgs/msg/Header`` leaves ``std_msgs/Header``
+    undefined there.
+
+    Parameters
+    ----------
+    field_type : str
+        The field's type without array or bound suffix (``std_msgs/Header``, ``Header``).
+    parent_package : str
+        Package of the message that has the field.
+
+    Returns
+    -------
+    str
+        ``pkg/Type`` (or the field's own ``pkg/msg/Type`` when it writes one).
+    """
+    return field_type if '/' in field_type else f'{parent_package}/{field_type}'
+
+
+def _type_key(name: str) -> Tuple[str, str]:
+    """(package, type) of ``pkg/Type`` or ``pkg/msg/Type``: the identity of a message type."""
+    parts = name.split('/')
+    return parts[0], parts[-1]
+
+
+def _field_types(text: str) -> List[str]:
+    """Non-primitive field types of a ``.msg`` text, as the fields write them, in order."""
+    out = []
     for line in text.splitlines():
         line = line.split('#', 1)[0].strip()
         if not line:
@@ -93,10 +126,47 @@ def _dependencies(text: str, pkg: str) -> List[str]:
         field_type = field_type.split('[', 1)[0].split('<=', 1)[0]
         if field_type in _PRIMITIVES:  # also every constant: constants are primitive
             continue
-        dep_pkg, _, dep_type = field_type.rpartition('/')
-        dep_pkg = dep_pkg.split('/', 1)[0] if dep_pkg else pkg
-        deps.add(f'{dep_pkg}/msg/{dep_type}')
-    return sorted(deps)
+        if field_type not in out:
+            out.append(field_type)
+    return out
+
+
+def _dependencies(text: str, pkg: str) -> List[str]:
+    """Nested types of a ``.msg`` text, named by :func:`dependency_name`, sorted."""
+    return sorted({dependency_name(t, pkg) for t in _field_types(text)})
+
+
+def upgrade_definition(text: str, type_name: str) -> str:
+    """A schema text with its ``MSG:`` lines named as rosbag2 names them.
+
+    Bags written before :func:`dependency_name` named dependencies ``MSG: pkg/msg/Type``. Each
+    ``MSG:`` line is renamed to the name the fields of the text use for that type (see
+    :func:`dependency_name`), else to ``pkg/Type``; everything else is kept byte for byte.
+
+    Parameters
+    ----------
+    text : str
+        ``ros2msg`` schema text.
+    type_name : str
+        The schema's top-level type (``pkg/msg/Type``): the package of the first section.
+    """
+    marker = _SEPARATOR + '\nMSG: '
+    sections = text.split('\n' + marker)
+    packages = [_type_key(type_name)[0]]
+    for section in sections[1:]:
+        packages.append(_type_key(section.split('\n', 1)[0].strip())[0])
+    written: Dict[Tuple[str, str], str] = {}
+    for section, pkg in zip(sections, packages):
+        body = section if section is sections[0] else section.partition('\n')[2]
+        for field_type in _field_types(body):
+            name = dependency_name(field_type, pkg)
+            written.setdefault(_type_key(name), name)
+    out = [sections[0]]
+    for section in sections[1:]:
+        head, newline, body = section.partition('\n')
+        key = _type_key(head.strip())
+        out.append(written.get(key, f'{key[0]}/{key[1]}') + newline + body)
+    return ('\n' + marker).join(out)
 
 
 def message_definition(type_name: str) -> str:
@@ -111,7 +181,8 @@ def message_definition(type_name: str) -> str:
     -------
     str
         The type's ``.msg`` text, then for each dependency (depth first, each once) a line of 80
-        ``=``, a line ``MSG: pkg/msg/Dep`` and the dependency's ``.msg`` text.
+        ``=``, a line ``MSG: pkg/Dep`` (named by :func:`dependency_name`) and the dependency's
+        ``.msg`` text.
 
     Raises
     ------
@@ -119,7 +190,7 @@ def message_definition(type_name: str) -> str:
         If the name is malformed or a ``.msg`` file cannot be found.
     """
     pkg, typ = _normalize_type(type_name)
-    seen = {f'{pkg}/msg/{typ}'}
+    seen = {(pkg, typ)}
 
     def expand(dep_pkg: str, dep_type: str, depth: int) -> str:
         if depth > 50:
@@ -127,10 +198,10 @@ def message_definition(type_name: str) -> str:
         text = _msg_file(dep_pkg, dep_type).read_text()
         out = text
         for dep in _dependencies(text, dep_pkg):
-            if dep not in seen:
-                seen.add(dep)
-                sub_pkg, _, sub_type = dep.split('/')
-                out += f'\n{_SEPARATOR}\nMSG: {dep}\n' + expand(sub_pkg, sub_type, depth + 1)
+            key = _type_key(dep)
+            if key not in seen:
+                seen.add(key)
+                out += f'\n{_SEPARATOR}\nMSG: {dep}\n' + expand(key[0], key[1], depth + 1)
         return out
 
     return expand(pkg, typ, 0)
@@ -380,6 +451,46 @@ class _Sink:
         self._file.close()
 
 
+class BagBusyError(ValueError):
+    """The bag directory is being written by another process (its lock is held)."""
+
+
+class _BagLock:
+    """Exclusive ``fcntl.flock`` on ``<bag>/.recording.lock`` for as long as a bag is written.
+
+    A second writer (another recorder, :func:`reindex`) on the same directory would swap or
+    corrupt the file under the first; the lock makes it refuse instead. The kernel drops the
+    lock when the holder exits, so after a SIGKILL the bag can be reindexed. The file holds the
+    holder's pid (for the error message) and is removed when the lock is released normally.
+    """
+
+    def __init__(self, directory: pathlib.Path, purpose: str):
+        import fcntl
+        self.path = pathlib.Path(directory) / LOCK_FILE
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self._fd)
+            self._fd = None
+            holder = lock_holder(directory)
+            who = f'process {holder}' if holder and holder > 0 else 'another process'
+            raise BagBusyError(f'bag {directory} is being written by {who} (lock {self.path}); '
+                               f'stop it before {purpose}') from None
+        os.ftruncate(self._fd, 0)
+        os.write(self._fd, f'{os.getpid()}\n'.encode())
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            self.path.unlink()
+        except OSError:
+            pass
+        os.close(self._fd)  # closing the descriptor releases the flock
+        self._fd = None
+
+
 def _compression(name: str) -> CompressionType:
     key = str(name).lower()
     if key not in COMPRESSIONS:
@@ -423,6 +534,14 @@ class BagWriter:
         if self.directory.exists() and not self.directory.is_dir():
             raise NotADirectoryError(f'bag path {self.directory} exists and is not a directory')
         self.directory.mkdir(parents=True, exist_ok=True)
+        self._bag_lock = _BagLock(self.directory, 'writing another bag into it')
+        try:
+            self._open(chunk_size, compression_type, metadata, sync_interval)
+        except BaseException:
+            self._bag_lock.release()
+            raise
+
+    def _open(self, chunk_size, compression_type, metadata, sync_interval) -> None:
         self.relative_path = f'{self.directory.resolve().name}_0.mcap'
         self.mcap_path = self.directory / self.relative_path
         for existing in (self.mcap_path, self.directory / METADATA_FILE):
@@ -588,6 +707,7 @@ class BagWriter:
             self._closed = True
             self.durable_message_count = self.message_count
             _write_metadata_yaml(self.directory, document)
+            self._bag_lock.release()
 
     def __enter__(self) -> 'BagWriter':
         return self
@@ -597,60 +717,53 @@ class BagWriter:
 
 
 # ----------------------------------------------------------------------------- recovery
-def reindex(directory, *, compression: str = 'zstd', chunk_size: int = DEFAULT_CHUNK_SIZE,
-            keep_original: bool = False) -> Dict[str, Any]:
-    """Rebuild ``metadata.yaml`` of a bag from its MCAP file(s) alone.
+def _needs_upgrade(path: pathlib.Path) -> bool:
+    """Whether a finished file has a schema named the old way (see :func:`upgrade_definition`);
+    an unreadable summary also counts (the rewrite from its records repairs it)."""
+    from mcap.reader import SeekingReader
+    try:
+        with open(path, 'rb') as stream:
+            summary = SeekingReader(stream).get_summary()
+    except Exception:  # noqa: BLE001 - damaged summary: rebuild from the records
+        return True
+    if summary is None:
+        return True
+    for schema in summary.schemas.values():
+        if schema.encoding == 'ros2msg':
+            text = schema.data.decode(errors='replace')
+            if upgrade_definition(text, schema.name) != text:
+                return True
+    return False
 
-    A finished file is only read. An unfinished one (writer killed: no summary, no footer, so
-    rosbags refuses it) is read up to its last complete record and rewritten as a finished file
-    with the same schemas, channels (with their QoS metadata), metadata records and messages;
-    the rewrite replaces it atomically.
 
-    Parameters
-    ----------
-    directory : str or path
-        Bag directory (or one of its ``.mcap`` files).
-    compression, chunk_size
-        Used for a rewritten file.
-    keep_original : bool
-        Keep an unfinished file as ``<file>.unfinished`` next to its rewrite.
+def _schema_data(record: Schema) -> bytes:
+    if record.encoding != 'ros2msg':
+        return record.data
+    try:
+        text = record.data.decode()
+    except UnicodeDecodeError:
+        return record.data
+    return upgrade_definition(text, record.name).encode()
 
-    Returns
-    -------
-    dict
-        The new ``rosbag2_bagfile_information``.
 
-    Raises
-    ------
-    FileNotFoundError
-        No such directory, or no ``.mcap`` in it.
-    ValueError
-        A file that is not MCAP or a corrupt (not merely truncated) record.
-    """
-    directory = pathlib.Path(directory)
-    if directory.is_file() and directory.suffix == '.mcap':
-        directory = directory.parent
-    if not directory.is_dir():
-        raise FileNotFoundError(f'bag directory {directory} does not exist')
-    _, paths = resolve_bag(directory)
-    compression_type = _compression(compression)
-    topics: Dict[str, Dict[str, Any]] = {}
-    files = []
-    custom: Dict[str, str] = {}
-    distro = ROS_DISTRO
-    for path in paths:
-        out = sink = None
-        out_path = path.with_name(path.name + '.reindex')
-        if not is_finished(path):
-            if out_path.exists():
-                out_path.unlink()
-            sink = _Sink(out_path)
-            out = Writer(sink, chunk_size=int(chunk_size), compression=compression_type)
+def _rewrite_file(path: pathlib.Path, out_path: pathlib.Path, compression_type,
+                  chunk_size: int, topics: Dict[str, Dict[str, Any]], custom: Dict[str, str],
+                  distro: str, rewrite: bool) -> Tuple[Tuple[str, int, int, int], str]:
+    """Read one file's records (counting them into ``topics``); with ``rewrite`` copy them to a
+    finished ``out_path`` with upgraded schema texts. Returns (files entry, ros distro)."""
+    out = sink = None
+    if rewrite:
+        if out_path.exists():
+            out_path.unlink()
+        sink = _Sink(out_path)
+        out = Writer(sink, chunk_size=int(chunk_size), compression=compression_type)
+    try:
         schemas: Dict[int, Schema] = {}
         channels: Dict[int, Channel] = {}
         new_ids: Dict[Tuple[str, int], int] = {}
         count, start, end = 0, None, None
-        for record in RecordScanner(path):
+        scanner = RecordScanner(path)
+        for record in scanner:
             if isinstance(record, Header):
                 if out is not None:
                     out.start(profile=record.profile or 'ros2', library=record.library)
@@ -658,7 +771,7 @@ def reindex(directory, *, compression: str = 'zstd', chunk_size: int = DEFAULT_C
                 schemas[record.id] = record
                 if out is not None and ('s', record.id) not in new_ids:
                     new_ids['s', record.id] = out.register_schema(
-                        record.name, record.encoding, record.data)
+                        record.name, record.encoding, _schema_data(record))
             elif isinstance(record, Channel):
                 channels[record.id] = record
                 schema = schemas.get(record.schema_id)
@@ -695,20 +808,118 @@ def reindex(directory, *, compression: str = 'zstd', chunk_size: int = DEFAULT_C
                     custom.update(record.metadata)
                 if out is not None:
                     out.add_metadata(record.name, dict(record.metadata))
-        files.append((path.name, start or 0, end or 0, count))
+        if not scanner.header_seen:
+            size = path.stat().st_size
+            raise ValueError(f'{path} is cut at {size} bytes, before the end of its MCAP header '
+                             f'record: nothing to recover')
+        entry = (path.name, start or 0, end or 0, count)
         if out is not None:
-            document = metadata_document([files[-1]], list(topics.values()), custom, distro)
+            document = metadata_document([entry], [t for t in topics.values()], custom, distro)
             out.add_metadata(ROSBAG2_METADATA, {
                 'serialized_metadata': yaml.safe_dump(document, sort_keys=False)})
             out.finish()
             os.fsync(sink.fileno())
             sink.close()
+            _check_rewrite(out_path, count)
+        return entry, distro
+    except BaseException:
+        if sink is not None:
+            sink.close()
+        if out_path.exists():
+            out_path.unlink()
+        raise
+
+
+def _check_rewrite(path: pathlib.Path, count: int) -> None:
+    """The rewritten file must be a finished MCAP holding every message that was read."""
+    from mcap.reader import SeekingReader
+    with open(path, 'rb') as stream:
+        stats = SeekingReader(stream).get_summary().statistics
+    if not is_finished(path) or stats.message_count != count:
+        raise ValueError(f'rewrite of {path.name} holds {stats.message_count} messages, '
+                         f'not {count}: original kept')
+
+
+def reindex(directory, *, compression: str = 'zstd', chunk_size: int = DEFAULT_CHUNK_SIZE,
+            keep_original: bool = False) -> Dict[str, Any]:
+    """Rebuild ``metadata.yaml`` of a bag from its MCAP file(s) alone, and repair the files.
+
+    A finished file whose schemas are current is only read. An unfinished one (writer killed:
+    no summary, no footer, so rosbags refuses it) is read up to its last complete record, and a
+    file of the old writer (schema dependencies named ``MSG: pkg/msg/Type``, which Foxglove
+    cannot decode) is read whole; both are rewritten as finished files with the same channels
+    (with their QoS metadata), metadata records and messages (log and publish times, sequence
+    numbers, bytes) and the schema texts named as rosbag2 names them
+    (:func:`upgrade_definition`). A rewrite must hold every message read, then it replaces its
+    file atomically; on any error no file of the bag is changed and no temporary file is left.
+    A bag being written (its lock held, see :class:`BagWriter`) is refused.
+
+    Parameters
+    ----------
+    directory : str or path
+        Bag directory (or one of its ``.mcap`` files).
+    compression, chunk_size
+        Used for a rewritten file.
+    keep_original : bool
+        Keep a rewritten file as ``<file>.unfinished`` (or ``<file>.orig`` for a finished
+        file whose schemas were upgraded) next to its rewrite.
+
+    Returns
+    -------
+    dict
+        The new ``rosbag2_bagfile_information``.
+
+    Raises
+    ------
+    FileNotFoundError
+        No such directory, or no ``.mcap`` in it.
+    BagBusyError
+        The bag is being recorded.
+    ValueError
+        A file that is not MCAP (or cut inside its header), or a corrupt (not merely
+        truncated) record or chunk.
+    """
+    directory = pathlib.Path(directory)
+    if directory.is_file() and directory.suffix == '.mcap':
+        directory = directory.parent
+    if not directory.exists():
+        raise FileNotFoundError(f'bag directory {directory} does not exist')
+    if not directory.is_dir():
+        raise ValueError(f'{directory} is not a bag directory or an .mcap file')
+    compression_type = _compression(compression)
+    _, paths = resolve_bag(directory)
+    lock = _BagLock(directory, 'reindexing it')
+    try:
+        topics: Dict[str, Dict[str, Any]] = {}
+        files = []
+        custom: Dict[str, str] = {}
+        distro = ROS_DISTRO
+        rewritten: List[Tuple[pathlib.Path, pathlib.Path, bool]] = []
+        try:
+            for path in paths:
+                finished = is_finished(path)
+                rewrite = not finished or _needs_upgrade(path)
+                out_path = path.with_name(path.name + '.reindex')
+                entry, distro = _rewrite_file(path, out_path, compression_type, chunk_size,
+                                              topics, custom, distro, rewrite)
+                files.append(entry)
+                if rewrite:
+                    rewritten.append((path, out_path, finished))
+        except BaseException:
+            for _, out_path, _ in rewritten:
+                if out_path.exists():
+                    out_path.unlink()
+            raise
+        for path, out_path, finished in rewritten:
             if keep_original:
-                os.replace(path, path.with_name(path.name + '.unfinished'))
+                os.replace(path, path.with_name(path.name + ('.orig' if finished
+                                                             else '.unfinished')))
             os.replace(out_path, path)
-    document = metadata_document(files, list(topics.values()), custom, distro)
-    stale = directory / (METADATA_FILE + '.tmp')
-    if stale.exists():
-        stale.unlink()
-    _write_metadata_yaml(directory, document)
-    return document
+        document = metadata_document(files, list(topics.values()), custom, distro)
+        stale = directory / (METADATA_FILE + '.tmp')
+        if stale.exists():
+            stale.unlink()
+        _write_metadata_yaml(directory, document)
+        return document
+    finally:
+        lock.release()
