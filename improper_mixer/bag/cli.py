@@ -2,9 +2,14 @@
 
 Usage::
 
-    improper-mixer-bag info BAG                 # what `ros2 bag info` prints
+    improper-mixer-bag info BAG                 # what `ros2 bag info` prints, from the files
     improper-mixer-bag report BAG [BAG ...] [--out DIR] [--support NAME ...]
     improper-mixer-bag reindex DIR [--keep-original]
+
+``info`` reads the MCAP files whole (every chunk's CRC checked) and shows what they hold; where
+``metadata.yaml`` says otherwise (a truncated, lying or still-recording bag) it shows both, and a
+damaged bag (not MCAP, corrupt chunks) is named as such with exit status 1. ``report`` refuses
+a damaged bag (exit 2) rather than plot part of it.
 
 ``report`` decodes the mixer's topics (matched by suffix, so namespaced runs such as
 ``/queues_equal/mixer/probabilities`` work) and writes PNG plots (matplotlib, Agg) and
@@ -37,7 +42,7 @@ import numpy as np
 from .reader import BagInfo, bag_info, match_topics, read_messages
 from .writer import reindex
 
-__all__ = ['main', 'format_info', 'running_min_support', 'c_bar', 'load_run', 'report']
+__all__ = ['main', 'format_info', 'inspect', 'running_min_support', 'c_bar', 'load_run', 'report']
 
 
 # --------------------------------------------------------------------------------- info
@@ -56,8 +61,17 @@ def _stamp(ns: int) -> str:
     return f'{text}.{nsec:09d} ({sec}.{nsec:09d})'
 
 
-def format_info(info: BagInfo) -> str:
-    """The text of ``ros2 bag info`` for a bag."""
+def format_info(info: BagInfo, claimed: Optional[BagInfo] = None) -> str:
+    """The text of ``ros2 bag info`` for a bag.
+
+    Parameters
+    ----------
+    info : BagInfo
+        What to show: the counts of the files themselves (see :func:`inspect`).
+    claimed : BagInfo, optional
+        What ``metadata.yaml`` says; where its counts differ, both are shown.
+    """
+    claimed_topics = {t.name: t.message_count for t in claimed.topics} if claimed else {}
     width = 19  # `ros2 bag info` aligns values after 'Topic information: '
     lines = ['']
     files = [f.name for f in info.files]
@@ -71,9 +85,23 @@ def format_info(info: BagInfo) -> str:
                  f'{duration % 1_000_000_000:09d}s')
     lines.append(f"{'Start:':<{width}}{_stamp(info.start_ns)}")
     lines.append(f"{'End:':<{width}}{_stamp(info.end_ns)}")
-    lines.append(f"{'Messages:':<{width}}{info.message_count}")
-    topics = [f'Topic: {t.name} | Type: {t.type} | Count: {t.message_count} | '
-              f'Serialization Format: {t.serialization_format}' for t in info.topics]
+    messages = f'{info.message_count}'
+    if claimed is not None and claimed.message_count != info.message_count:
+        messages += f' (metadata.yaml says {claimed.message_count})'
+    lines.append(f"{'Messages:':<{width}}{messages}")
+
+    def count(topic):
+        said = claimed_topics.get(topic.name, 0)
+        if claimed is None or said == topic.message_count:
+            return str(topic.message_count)
+        return f'{topic.message_count} (metadata.yaml says {said})'
+
+    listed = list(info.topics) + [  # topics only metadata.yaml knows
+        type(t)(t.name, t.type, 0, t.serialization_format) for t in (claimed.topics if claimed
+                                                                     else [])
+        if t.name not in {i.name for i in info.topics}]
+    topics = [f'Topic: {t.name} | Type: {t.type} | Count: {count(t)} | '
+              f'Serialization Format: {t.serialization_format}' for t in listed]
     lines.append(f"{'Topic information:':<{width}}{topics[0] if topics else ''}")
     lines += [' ' * width + t for t in topics[1:]]
     lines.append(f"{'Service:':<{width}}0")
@@ -82,10 +110,46 @@ def format_info(info: BagInfo) -> str:
         pairs = ', '.join(f'{k}={v if len(v) <= 40 else v[:37] + "..."}'
                           for k, v in sorted(info.custom_data.items()))
         lines.append(f"{'Run parameters:':<{width}}{pairs}")
-    if not info.finished:
-        lines.append(f"{'Note:':<{width}}unfinished MCAP (writer stopped without closing): "
-                     f'counts are from the last sync; run `improper-mixer-bag reindex`')
+    notes = []
+    if claimed is not None and _differs(info, claimed):
+        notes.append('the counts shown are what the MCAP files hold; metadata.yaml differs'
+                     + ('' if info.problems else
+                        ' (run `improper-mixer-bag reindex` to rebuild it)'))
+    if not info.finished and not info.problems:
+        notes.append('unfinished MCAP (writer stopped without closing, or still recording): '
+                     'run `improper-mixer-bag reindex` once it has stopped')
+    notes += [f'DAMAGED: {p}' for p in info.problems]
+    for i, note in enumerate(notes):
+        lines.append(f"{'Note:' if i == 0 else '':<{width}}{note}")
     return '\n'.join(lines) + '\n'
+
+
+def _differs(info: BagInfo, claimed: BagInfo) -> bool:
+    return (info.message_count != claimed.message_count
+            or {t.name: t.message_count for t in info.topics if t.message_count}
+            != {t.name: t.message_count for t in claimed.topics if t.message_count})
+
+
+def inspect(path) -> Tuple[BagInfo, Optional[BagInfo]]:
+    """(what the files hold, what ``metadata.yaml`` says or None) of a bag.
+
+    The files are read whole, every chunk's CRC checked (:func:`bag_info` with ``verify``), so
+    a truncated, lying or corrupt bag shows its true counts and its damage.
+    """
+    real = bag_info(path, from_files=True, verify=True)
+    claimed = None
+    if pathlib.Path(path).is_dir():
+        claimed = bag_info(path)
+        real.ros_distro = real.ros_distro or claimed.ros_distro
+    return real, claimed
+
+
+def _check_intact(info: BagInfo) -> None:
+    if info.problems:
+        raise ValueError(f'bag {info.path} is damaged, its data cannot be trusted: '
+                         f'{info.problems[0]}'
+                         + (f' (and {len(info.problems) - 1} more)' if len(info.problems) > 1
+                            else ''))
 
 
 # ------------------------------------------------------------------------------- report
@@ -129,7 +193,8 @@ def load_run(path) -> Dict[str, object]:
         ``selected`` (tick indices), ``selected_names``, ``progress`` (rows iteration,
         episode, mean_return, last_return) and the matched topic names.
     """
-    info = bag_info(path, from_files=True)
+    info = bag_info(path, from_files=True, verify=True)
+    _check_intact(info)
     recorded = [t.name for t in info.topics]
 
     def find(suffix):
@@ -324,7 +389,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_info = sub.add_parser('info', help='print what `ros2 bag info` prints')
     p_info.add_argument('bag', help='bag directory or .mcap file')
     p_info.add_argument('--from-files', action='store_true',
-                        help='count the MCAP contents instead of trusting metadata.yaml')
+                        help='show only what the MCAP files hold (without metadata.yaml)')
     p_report = sub.add_parser('report', help='plots and summary.txt of one or more runs')
     p_report.add_argument('bags', nargs='+', metavar='BAG')
     p_report.add_argument('--out', help='output directory (default <first bag>_report)')
@@ -342,7 +407,12 @@ def main(args: Optional[List[str]] = None) -> int:
     opts = build_parser().parse_args(sys.argv[1:] if args is None else args)
     try:
         if opts.command == 'info':
-            sys.stdout.write(format_info(bag_info(opts.bag, from_files=opts.from_files)))
+            real, claimed = inspect(opts.bag)
+            sys.stdout.write(format_info(real, None if opts.from_files else claimed))
+            if real.problems:
+                print(f'improper-mixer-bag: error: {opts.bag} is damaged: {real.problems[0]}',
+                      file=sys.stderr)
+                return 1
         elif opts.command == 'report':
             first = pathlib.Path(opts.bags[0])
             out = opts.out or str(first.with_name(first.stem + '_report')

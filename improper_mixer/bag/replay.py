@@ -73,12 +73,15 @@ class Replay(Node):
     Raises
     ------
     FileNotFoundError, ValueError
-        Missing bag, unknown topic, or a type that is not installed.
+        Missing bag, a damaged one (not MCAP, a chunk failing its CRC or decompression),
+        unknown topic, or a type that is not installed.
     """
 
     def __init__(self, bag, *, topics: Optional[Sequence[str]] = None, clock: bool = True,
                  depth: int = 1000, node_name: str = 'replay', **kwargs):
-        info = bag_info(bag, from_files=True)
+        info = bag_info(bag, from_files=True, verify=True)
+        if info.problems:  # found before anything is published, not by a decoder mid-replay
+            raise ValueError(f'bag {bag} is damaged, not replaying it: {info.problems[0]}')
         recorded = [t.name for t in info.topics]
         if topics:
             names = match_topics(recorded, topics)
