@@ -306,6 +306,56 @@ def test_recorder_uses_sim_time_in_process(tmp_path, graph):
     assert read_metadata(bag)['starting_time']['nanoseconds_since_epoch'] == 42 * 10 ** 9
 
 
+def test_recorder_syncs_after_the_clock_stops(tmp_path, graph, install_exe):
+    """use_sim_time, one /clock, then a burst: every message is synced (steady sync timer),
+    so a SIGKILL afterwards loses nothing."""
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import String
+
+    n = 50
+    node = graph.node('talker')
+    clock_pub = node.create_publisher(Clock, '/clock', _durable(1))
+    pub = node.create_publisher(String, 'chatter', _durable(n))
+    bag = tmp_path / 'stopped_clock'
+    proc = _recorder(install_exe, bag, ['chatter'], ['std_msgs/msg/String'],
+                     'use_sim_time:=true')
+    try:
+        _wait_matched([pub])
+        clock = Clock()
+        clock.clock.sec = 5
+        clock_pub.publish(clock)  # the last /clock: sim time stands still from here
+        for i in range(n):
+            pub.publish(String(data=str(i)))
+        wait_for(lambda: metadata_count(bag) == n, 15, f'a sync covering all {n} messages')
+    finally:
+        code = stop_process(proc, signal.SIGKILL)
+    assert code == -signal.SIGKILL
+    assert reindex(bag)['message_count'] == n
+    assert [m.data for _, _, m in _rosbags_messages(bag)] == [str(i) for i in range(n)]
+
+
+def test_recorder_discovers_before_the_first_clock(tmp_path, graph, install_exe):
+    """use_sim_time and no /clock at all: the recorder still discovers the type of a topic,
+    subscribes and syncs (its timers do not wait for sim time)."""
+    from std_msgs.msg import String
+
+    n = 20
+    node = graph.node('talker')
+    pub = node.create_publisher(String, 'chatter', _durable(n))
+    for i in range(n):  # published before the recorder exists: transient_local delivers them
+        pub.publish(String(data=str(i)))
+    bag = tmp_path / 'no_clock'
+    proc = _recorder(install_exe, bag, ['chatter'], None, 'use_sim_time:=true')
+    try:
+        _wait_matched([pub])
+        wait_for(lambda: metadata_count(bag) == n, 15, f'all {n} messages synced')
+    finally:
+        code = stop_process(proc)
+    assert code == 0, process_log(proc)
+    assert [m.data for _, _, m in _rosbags_messages(bag)] == [str(i) for i in range(n)]
+    assert {m.log_time for m in read_messages(bag)} == {0}  # sim time before any /clock
+
+
 @pytest.mark.parametrize('params,needle', [
     ([], "'topics' is required"),
     (['topics:=[a,b]', 'types:=[std_msgs/msg/String]'], 'one entry per topic'),

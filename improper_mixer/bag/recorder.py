@@ -29,6 +29,11 @@ run_parameters : str
 sync_interval : float
     Seconds between two syncs of the bag (chunk finished, fsync, ``metadata.yaml``).
 
+The sync and discovery timers run on the steady clock whatever ``use_sim_time`` says, so the
+recorder subscribes before the first ``/clock`` and keeps syncing after the last one.
+While it records, the bag directory is locked (see :class:`~improper_mixer.bag.writer.BagWriter`):
+``improper-mixer-bag reindex`` refuses it until the recorder has exited.
+
 Log time (and publish time) is the receive time on the node clock: ``/clock`` when
 ``use_sim_time`` is true, else the system time. (The middleware's source/reception timestamps are
 not used: rclpy 7.1.6's EventsExecutor fails on callbacks that take a MessageInfo.)
@@ -49,6 +54,7 @@ from typing import Dict, List, Optional
 import rclpy
 import yaml
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -62,6 +68,7 @@ __all__ = ['Recorder', 'main']
 
 _IGNORED = ('/rosout', '/parameter_events')
 _DRAIN_LIMIT = 10000  # messages taken per callback before the executor gets control back
+DISCOVERY_PERIOD = 0.1  # s between two graph queries while topics wait for a publisher
 
 
 def _take(subscription) -> Optional[bytes]:
@@ -155,8 +162,14 @@ class Recorder(Node):
             sync_interval=float(self.get_parameter('sync_interval').value))
         self._closed = False
         self._subscribe_known()
+        # Steady time, not the node clock: under use_sim_time a ROS-time timer fires only while
+        # /clock advances, so nothing would be discovered before the first /clock and nothing
+        # synced after the last one (a crash then loses everything since).
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         period = max(0.05, min(0.5, self.writer.sync_interval))
-        self._timer = self.create_timer(period, self._on_timer)
+        self._timer = self.create_timer(period, self._on_sync_timer, clock=self._steady)
+        self._discovery_timer = self.create_timer(DISCOVERY_PERIOD, self._on_discovery_timer,
+                                                  clock=self._steady)
         self.get_logger().info(f'recording to {self.writer.directory}: '
                                f"{'all topics' if self._record_all else sorted(self._topics)}")
 
@@ -267,12 +280,15 @@ class Recorder(Node):
                 self.get_logger().error(f'cannot record {topic.name}: {exc}')
                 topic.subscription = False
 
-    def _on_timer(self) -> None:
+    def _on_discovery_timer(self) -> None:
         if self._closed:
             return
         if self._record_all or any(t.subscription is None for t in self._topics.values()):
             self._subscribe_known()
-        self.writer.maybe_sync()
+
+    def _on_sync_timer(self) -> None:
+        if not self._closed:
+            self.writer.maybe_sync()
 
     # --------------------------------------------------------------------- closing
     def drain(self, timeout: float = 2.0) -> int:
