@@ -356,6 +356,49 @@ def test_recorder_discovers_before_the_first_clock(tmp_path, graph, install_exe)
     assert {m.log_time for m in read_messages(bag)} == {0}  # sim time before any /clock
 
 
+def test_a_flood_on_one_topic_does_not_starve_the_others_at_stop(tmp_path, graph):
+    """At stop the recorder takes what the middleware holds: a flood backlog on the first topic
+    (more than the drain's time budget) must not leave the messages of the next topic untaken
+    (that is how a flood of wrong-stamp commands cost plant/command ticks at the end of a run)."""
+    from rclpy.duration import Duration
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import String
+
+    from improper_mixer.bag.recorder import Recorder
+
+    flood_n, steady_n = 4000, 40
+    bag = tmp_path / 'flood'
+    recorder = Recorder(context=graph.context, namespace='/ns', parameter_overrides=[
+        Parameter('bag', value=str(bag)), Parameter('topics', value=['flood', 'plant/command']),
+        Parameter('types', value=['std_msgs/msg/String'] * 2), Parameter('depth', value=flood_n)])
+    node = graph.node('talker', namespace='/ns')
+    flood = node.create_publisher(String, 'flood', _durable(flood_n))
+    steady = node.create_publisher(String, 'plant/command', _durable(steady_n))
+    try:
+        _wait_matched([flood, steady])
+        msg = String(data='x' * 16)
+        for i in range(flood_n):  # the recorder does not spin: all of it waits in its readers
+            flood.publish(msg)
+            if i % 100 == 0:
+                steady.publish(String(data=str(i // 100)))
+        assert flood.wait_for_all_acked(Duration(seconds=60))
+        assert steady.wait_for_all_acked(Duration(seconds=60))
+        start = time.monotonic()
+        recorder.drain(timeout=0.05)  # less than the flood needs: the budget must be shared
+        drain_s = time.monotonic() - start
+        taken = {name: t['message_count'] for name, t in recorder.writer.topics.items()}
+    finally:
+        recorder.destroy_node()  # drains the rest and closes the bag
+    assert taken.get('/ns/plant/command', 0) == steady_n, taken
+    counts = {t.name: t.message_count for t in bag_info(bag, from_files=True).topics}
+    assert counts['/ns/plant/command'] == steady_n, counts
+    assert [m.data for t, _, m in _rosbags_messages(bag) if t == '/ns/plant/command'] == \
+        [str(i) for i in range(steady_n)]
+    assert counts['/ns/flood'] == flood_n  # the rest at close, within its budget
+    print(f'\nflood at stop: {taken["/ns/flood"]} of {flood_n} flood messages and all '
+          f'{steady_n} plant/command taken in a {drain_s:.2f} s drain')
+
+
 @pytest.mark.parametrize('params,needle', [
     ([], "'topics' is required"),
     (['topics:=[a,b]', 'types:=[std_msgs/msg/String]'], 'one entry per topic'),

@@ -380,3 +380,30 @@ def test_unfinished_copy_is_readable_by_our_reader(tmp_path):
     writer.close()
     assert [m.log_time for m in read_messages(copy / 'live_0.mcap')] == [10, 11, 12, 13, 14]
     assert not bag_info(copy).finished and bag_info(copy).message_count == 5
+
+
+@pytest.mark.parametrize('compression', ['zstd', 'none'])
+def test_fast_message_path_writes_what_mcap_writes(tmp_path, compression):
+    """BagWriter's packed message records give the file mcap's own add_message gives, byte for
+    byte: several channels, log times out of order, many chunks, and a sync mid-way."""
+    from improper_mixer.bag.writer import BagWriter
+
+    def write(directory, fast):
+        bag = BagWriter(directory, chunk_size=4096, compression=compression,
+                        metadata={'seed': 1}, sync_interval=float('inf'))
+        assert bag._fast is not None  # mcap's internals are those the fast path knows
+        if not fast:
+            bag._fast = None
+        bag.add_topic('/a', 'std_msgs/msg/String')
+        bag.add_topic('/b', 'sensor_msgs/msg/JointState')
+        for i in range(3000):
+            topic = '/a' if i % 3 else '/b'
+            t = BASE_NS + (i * 7919) % 5000 * 1000  # not monotonic
+            bag.write(topic, bytes([i % 251]) * (i % 97), t, t - 5, sequence=i)
+            if i == 1500:
+                bag.sync()
+        bag.close()
+        return next(pathlib.Path(directory).glob('*.mcap')).read_bytes()
+
+    fast, slow = write(tmp_path / 'f' / 'bag', True), write(tmp_path / 's' / 'bag', False)
+    assert fast == slow and len(fast) > 10 * 4096

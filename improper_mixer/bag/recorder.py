@@ -40,7 +40,8 @@ not used: rclpy 7.1.6's EventsExecutor fails on callbacks that take a MessageInf
 Under a standard rclpy executor each callback also takes every further message the middleware
 holds (``Subscription.handle.take_message``), which multiplies the rate the node keeps up with;
 the EventsExecutor takes messages itself. SIGINT/SIGTERM drain what the middleware already
-holds and close the bag cleanly.
+holds (the topics taking turns, so a flooded one cannot use up the drain's time) and close the
+bag cleanly.
 """
 from __future__ import annotations
 
@@ -67,7 +68,10 @@ from .writer import DEFAULT_CHUNK_SIZE, BagWriter
 __all__ = ['Recorder', 'main']
 
 _IGNORED = ('/rosout', '/parameter_events')
-_DRAIN_LIMIT = 10000  # messages taken per callback before the executor gets control back
+# Messages taken per callback before the executor gets control back: enough to make the
+# executor's per-callback cost negligible, few enough (tens of ms) that a flooded topic does
+# not hold up the others' callbacks for long.
+_DRAIN_LIMIT = 1000
 DISCOVERY_PERIOD = 0.1  # s between two graph queries while topics wait for a publisher
 
 
@@ -233,7 +237,7 @@ class Recorder(Node):
         if offers:
             self._add_topic(topic, offers)
         writer = self.writer
-        clock = self.get_clock()
+        clock = self.get_clock().handle  # Clock.now() builds a Time object: 3x the cost
 
         def on_message(data, topic=topic):
             if not topic.added:
@@ -248,7 +252,9 @@ class Recorder(Node):
                 handle_one(taken)
 
         def handle_one(data, name=topic.name):
-            writer.write(name, data, clock.now().nanoseconds)
+            with clock:
+                now = clock.get_now().nanoseconds
+            writer.write(name, data, now)
 
         topic.handle = handle_one
         topic.subscription = self.create_subscription(
@@ -292,21 +298,27 @@ class Recorder(Node):
 
     # --------------------------------------------------------------------- closing
     def drain(self, timeout: float = 2.0) -> int:
-        """Take and write the messages the middleware already holds (for at most ``timeout``
-        seconds, in case publishers keep going); returns how many."""
+        """Take and write the messages the middleware already holds; returns how many.
+
+        The topics take turns, one message each per round, until every one is empty or
+        ``timeout`` seconds have passed (publishers may keep going): a flooded topic then
+        cannot use up the time while the messages of the others stay untaken.
+        """
         taken_total = 0
         deadline = time.monotonic() + timeout
-        for topic in self._topics.values():
-            if not topic.subscription:
-                continue
-            while time.monotonic() < deadline:
+        pending = [t for t in self._topics.values() if t.subscription]
+        while pending and time.monotonic() < deadline:
+            still = []
+            for topic in pending:
                 taken = _take(topic.subscription)
                 if taken is None:
-                    break
+                    continue
                 if not topic.added:
                     self._add_topic(topic, [])
                 topic.handle(taken)
                 taken_total += 1
+                still.append(topic)
+            pending = still
         return taken_total
 
     def close(self) -> None:
