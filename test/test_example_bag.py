@@ -42,3 +42,22 @@ def test_example_bag_forwarded_commands_are_the_selected_ones():
     for sel in msgs[f'{ns}/mixer/selected']:
         stamp = key(sel)
         assert forwarded[stamp] == by_controller[sel.name[0]][stamp]
+
+
+def test_example_bag_schemas_name_dependencies_as_rosbag2_does():
+    """``MSG: std_msgs/Header``, not ``MSG: std_msgs/msg/Header`` (Foxglove matches exactly)."""
+    from mcap.reader import make_reader
+
+    from improper_mixer.bag.writer import message_definition, upgrade_definition
+
+    (mcap,) = BAG.glob('*.mcap')
+    with open(mcap, 'rb') as stream:
+        schemas = make_reader(stream).get_summary().schemas.values()
+    heads = []
+    for schema in schemas:
+        text = schema.data.decode()
+        assert upgrade_definition(text, schema.name) == text
+        assert text == message_definition(schema.name)  # what the writer writes today
+        heads += [line for line in text.splitlines() if line.startswith('MSG: ')]
+    assert 'MSG: std_msgs/Header' in heads and 'MSG: builtin_interfaces/Time' in heads
+    assert not [h for h in heads if '/msg/' in h]
