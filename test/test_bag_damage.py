@@ -54,6 +54,12 @@ def test_reindex_refuses_a_bag_being_recorded(tmp_path, ros_domain, install_exe)
         line = _one_line_error(_bag_cli(install_exe, 'reindex', bag))
         assert f'being written by process {proc.pid}' in line, line
         assert mcap.stat().st_ino == inode and not list(bag.glob('*.reindex'))
+        info = _bag_cli(install_exe, 'info', bag)
+        assert info.returncode == 0 and f'being recorded by process {proc.pid}' in info.stdout
+        second = subprocess.run([install_exe('recorder'), '--ros-args', '-p', f'bag:={bag}',
+                                 '-p', 'topics:=[chatter]'], capture_output=True, text=True,
+                                timeout=30)
+        assert second.returncode == 2 and 'being written by process' in second.stderr, second
         assert proc.poll() is None
     finally:
         code = stop_process(proc, signal.SIGINT)

@@ -39,7 +39,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .reader import BagInfo, bag_info, match_topics, read_messages
+from .reader import BagInfo, bag_info, lock_holder, match_topics, read_messages
 from .writer import reindex
 
 __all__ = ['main', 'format_info', 'inspect', 'running_min_support', 'c_bar', 'load_run', 'report']
@@ -61,7 +61,8 @@ def _stamp(ns: int) -> str:
     return f'{text}.{nsec:09d} ({sec}.{nsec:09d})'
 
 
-def format_info(info: BagInfo, claimed: Optional[BagInfo] = None) -> str:
+def format_info(info: BagInfo, claimed: Optional[BagInfo] = None,
+                recording_pid: Optional[int] = None) -> str:
     """The text of ``ros2 bag info`` for a bag.
 
     Parameters
@@ -70,6 +71,8 @@ def format_info(info: BagInfo, claimed: Optional[BagInfo] = None) -> str:
         What to show: the counts of the files themselves (see :func:`inspect`).
     claimed : BagInfo, optional
         What ``metadata.yaml`` says; where its counts differ, both are shown.
+    recording_pid : int, optional
+        The process recording the bag right now (its lock holder), if any.
     """
     claimed_topics = {t.name: t.message_count for t in claimed.topics} if claimed else {}
     width = 19  # `ros2 bag info` aligns values after 'Topic information: '
@@ -111,6 +114,9 @@ def format_info(info: BagInfo, claimed: Optional[BagInfo] = None) -> str:
                           for k, v in sorted(info.custom_data.items()))
         lines.append(f"{'Run parameters:':<{width}}{pairs}")
     notes = []
+    if recording_pid:
+        notes.append(f'being recorded by process {recording_pid}: the counts grow until it '
+                     f'stops' if recording_pid > 0 else 'being recorded by another process')
     if claimed is not None and _differs(info, claimed):
         notes.append('the counts shown are what the MCAP files hold; metadata.yaml differs'
                      + ('' if info.problems else
@@ -408,7 +414,8 @@ def main(args: Optional[List[str]] = None) -> int:
     try:
         if opts.command == 'info':
             real, claimed = inspect(opts.bag)
-            sys.stdout.write(format_info(real, None if opts.from_files else claimed))
+            holder = lock_holder(opts.bag) if pathlib.Path(opts.bag).is_dir() else None
+            sys.stdout.write(format_info(real, None if opts.from_files else claimed, holder))
             if real.problems:
                 print(f'improper-mixer-bag: error: {opts.bag} is damaged: {real.problems[0]}',
                       file=sys.stderr)
@@ -423,7 +430,7 @@ def main(args: Optional[List[str]] = None) -> int:
             doc = reindex(opts.directory, keep_original=opts.keep_original)
             print(f"reindexed {opts.directory}: {doc['message_count']} messages on "
                   f"{len(doc['topics_with_message_count'])} topics")
-    except (FileNotFoundError, ValueError, NotADirectoryError) as exc:
+    except (OSError, ValueError) as exc:  # missing, damaged, busy, unreadable or read-only
         print(f'improper-mixer-bag: error: {exc}', file=sys.stderr)
         return 2
     return 0

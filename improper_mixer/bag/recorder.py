@@ -365,7 +365,7 @@ def main(args=None) -> int:
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ValueError, FileExistsError, NotADirectoryError) as exc:
+    except (ValueError, OSError) as exc:  # bad parameter, bag busy/existing/not writable
         print(f'recorder: error: {exc}', file=sys.stderr)
         code = 2
     finally:

@@ -470,7 +470,7 @@ def _fast_path(writer: Writer):
                   chunk.message_end_time, chunk.message_indices)
     except AttributeError:
         return None
-    if chunk is None or not hasattr(buffer, 'tell') or fields is None:
+    if chunk is None or not hasattr(buffer, 'tell') or len(fields) != 8:
         return None
     return stats, chunk, finalize, chunk_size
 
