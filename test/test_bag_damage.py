@@ -224,3 +224,46 @@ def test_copy_of_a_bag_does_not_copy_its_lock(tmp_path):
         assert lock_holder(live) == os.getpid() and lock_holder(tmp_path / 'copy') is None
     finally:
         writer.close()
+
+
+@pytest.mark.parametrize('which', [0, 2])
+def test_reindex_salvage_keeps_every_intact_chunk(tmp_path, install_exe, which):
+    """``reindex --salvage``: the corrupt chunk's messages are dropped, every other one kept
+    (channels of the dropped first chunk come from the summary); the result reads cleanly."""
+    from rosbags.highlevel import AnyReader
+
+    from improper_mixer.bag.reader import RecordScanner
+    from improper_mixer.bag.writer import BagWriter, serialize
+    from std_msgs.msg import String
+
+    bag = tmp_path / 'bag'
+    with BagWriter(bag, chunk_size=2048) as writer:
+        writer.add_topic('/a', 'std_msgs/msg/String')
+        for i in range(600):
+            writer.write('/a', serialize(String(data=f'{i:05d}')), 10**9 + i)
+    mcap = bag / 'bag_0.mcap'
+    data = bytearray(mcap.read_bytes())
+    chunks, pos = [], 8
+    while pos + 9 <= len(data) - 8:  # records up to the closing magic
+        opcode, length = struct.unpack_from('<BQ', data, pos)
+        if opcode == CHUNK:
+            chunks.append((pos, length))
+        pos += 9 + length
+    assert len(chunks) > 4
+    start, length = chunks[which]
+    scan = RecordScanner(mcap)
+    before = [r.data for r in scan if hasattr(r, 'channel_id') and hasattr(r, 'sequence')]
+    middle = start + 9 + length // 2
+    data[middle:middle + 4] = bytes(b ^ 0xFF for b in data[middle:middle + 4])
+    mcap.write_bytes(bytes(data))
+    assert _bag_cli(install_exe, 'reindex', bag).returncode == 2  # refused without --salvage
+    out = _bag_cli(install_exe, 'reindex', '--salvage', '--keep-original', bag)
+    assert out.returncode == 0, out.stderr
+    assert _bag_cli(install_exe, 'info', bag).returncode == 0
+    with AnyReader([bag]) as reader:
+        got = [raw for _, _, raw in reader.messages()]
+    kept = set(got)
+    assert 0 < len(before) - len(got) < len(before) // 4  # one chunk's worth lost
+    assert kept <= set(before) and len(kept) == len(got)
+    assert read_metadata(bag)['message_count'] == len(got)
+    assert (bag / 'bag_0.mcap.orig').exists()

@@ -4,7 +4,7 @@ Usage::
 
     improper-mixer-bag info BAG                 # what `ros2 bag info` prints, from the files
     improper-mixer-bag report BAG [BAG ...] [--out DIR] [--support NAME ...]
-    improper-mixer-bag reindex DIR [--keep-original]
+    improper-mixer-bag reindex DIR [--keep-original] [--salvage]
 
 ``info`` reads the MCAP files whole (every chunk's CRC checked) and shows what they hold; where
 ``metadata.yaml`` says otherwise (a truncated, lying or still-recording bag) it shows both, and a
@@ -404,7 +404,10 @@ def build_parser() -> argparse.ArgumentParser:
     p_reindex = sub.add_parser('reindex', help='rebuild metadata.yaml (and finish the MCAP)')
     p_reindex.add_argument('directory')
     p_reindex.add_argument('--keep-original', action='store_true',
-                           help='keep an unfinished MCAP as <file>.unfinished')
+                           help='keep a rewritten MCAP as <file>.unfinished (or .orig)')
+    p_reindex.add_argument('--salvage', action='store_true',
+                           help='rewrite a file with corrupt chunks without them (their '
+                                'messages are lost) instead of refusing')
     return parser
 
 
@@ -427,7 +430,8 @@ def main(args: Optional[List[str]] = None) -> int:
             for path in report(opts.bags, out, opts.support):
                 print(path)
         elif opts.command == 'reindex':
-            doc = reindex(opts.directory, keep_original=opts.keep_original)
+            doc = reindex(opts.directory, keep_original=opts.keep_original,
+                          salvage=opts.salvage)
             print(f"reindexed {opts.directory}: {doc['message_count']} messages on "
                   f"{len(doc['topics_with_message_count'])} topics")
     except (OSError, ValueError) as exc:  # missing, damaged, busy, unreadable or read-only

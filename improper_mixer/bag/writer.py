@@ -22,6 +22,11 @@ atomically (temporary file, fsync, rename) at every :meth:`BagWriter.sync` (at m
 chunk in progress, so what ``metadata.yaml`` counts is always on disk. A killed writer leaves an
 MCAP file without summary and footer, which rosbags refuses to open; :func:`reindex` reads
 every complete chunk of it, rewrites a finished file and rebuilds ``metadata.yaml``.
+
+While a :class:`BagWriter` is open it holds an ``flock`` on ``<dir>/.recording.lock``: a second
+writer or :func:`reindex` on that directory refuses (:class:`BagBusyError`) instead of swapping
+the file under it. The kernel drops the lock with its process, so a killed recorder's bag can be
+reindexed at once.
 """
 from __future__ import annotations
 
@@ -816,7 +821,8 @@ def _schema_data(record: Schema) -> bytes:
 
 def _rewrite_file(path: pathlib.Path, out_path: pathlib.Path, compression_type,
                   chunk_size: int, topics: Dict[str, Dict[str, Any]], custom: Dict[str, str],
-                  distro: str, rewrite: bool) -> Tuple[Tuple[str, int, int, int], str]:
+                  distro: str, rewrite: bool,
+                  salvage: bool = False) -> Tuple[Tuple[str, int, int, int], str]:
     """Read one file's records (counting them into ``topics``); with ``rewrite`` copy them to a
     finished ``out_path`` with upgraded schema texts. Returns (files entry, ros distro)."""
     out = sink = None
@@ -830,31 +836,46 @@ def _rewrite_file(path: pathlib.Path, out_path: pathlib.Path, compression_type,
         channels: Dict[int, Channel] = {}
         new_ids: Dict[Tuple[str, int], int] = {}
         count, start, end = 0, None, None
-        scanner = RecordScanner(path)
+        # A corrupt chunk may hold the schema and channel records of later messages: salvage
+        # takes them from a finished file's summary when the data section lost them.
+        spare = _summary_records(path) if salvage else ({}, {})
+
+        def take_schema(record: Schema) -> None:
+            schemas[record.id] = record
+            if out is not None and ('s', record.id) not in new_ids:
+                new_ids['s', record.id] = out.register_schema(
+                    record.name, record.encoding, _schema_data(record))
+
+        def take_channel(record: Channel) -> None:
+            channels[record.id] = record
+            if record.schema_id not in schemas and record.schema_id in spare[0]:
+                take_schema(spare[0][record.schema_id])
+            schema = schemas.get(record.schema_id)
+            qos = yaml.safe_load(record.metadata.get('offered_qos_profiles', '') or '[]')
+            topics.setdefault(record.topic, {
+                'name': record.topic, 'type': schema.name if schema else '',
+                'offered_qos_profiles': qos or [],
+                'type_description_hash': record.metadata.get('topic_type_hash', ''),
+                'message_count': 0})
+            if out is not None and ('c', record.id) not in new_ids:
+                new_ids['c', record.id] = out.register_channel(
+                    record.topic, record.message_encoding,
+                    new_ids.get(('s', record.schema_id), 0), dict(record.metadata))
+
+        scanner = RecordScanner(path, skip_corrupt=salvage)
         for record in scanner:
             if isinstance(record, Header):
                 if out is not None:
                     out.start(profile=record.profile or 'ros2', library=record.library)
             elif isinstance(record, Schema):
-                schemas[record.id] = record
-                if out is not None and ('s', record.id) not in new_ids:
-                    new_ids['s', record.id] = out.register_schema(
-                        record.name, record.encoding, _schema_data(record))
+                take_schema(record)
             elif isinstance(record, Channel):
-                channels[record.id] = record
-                schema = schemas.get(record.schema_id)
-                qos = yaml.safe_load(record.metadata.get('offered_qos_profiles', '') or '[]')
-                topics.setdefault(record.topic, {
-                    'name': record.topic, 'type': schema.name if schema else '',
-                    'offered_qos_profiles': qos or [],
-                    'type_description_hash': record.metadata.get('topic_type_hash', ''),
-                    'message_count': 0})
-                if out is not None and ('c', record.id) not in new_ids:
-                    new_ids['c', record.id] = out.register_channel(
-                        record.topic, record.message_encoding,
-                        new_ids.get(('s', record.schema_id), 0), dict(record.metadata))
+                take_channel(record)
             elif isinstance(record, Message):
                 channel = channels.get(record.channel_id)
+                if channel is None and record.channel_id in spare[1]:
+                    take_channel(spare[1][record.channel_id])
+                    channel = channels[record.channel_id]
                 if channel is None:
                     continue
                 topics[channel.topic]['message_count'] += 1
@@ -898,6 +919,19 @@ def _rewrite_file(path: pathlib.Path, out_path: pathlib.Path, compression_type,
         raise
 
 
+def _summary_records(path: pathlib.Path) -> Tuple[Dict[int, Schema], Dict[int, Channel]]:
+    """Schemas and channels of a finished file's summary section (empty if unreadable)."""
+    from mcap.reader import SeekingReader
+    if not is_finished(path):
+        return {}, {}
+    try:
+        with open(path, 'rb') as stream:
+            summary = SeekingReader(stream).get_summary()
+        return dict(summary.schemas), dict(summary.channels)
+    except Exception:  # noqa: BLE001 - damaged summary: only the data section is left
+        return {}, {}
+
+
 def _check_rewrite(path: pathlib.Path, count: int) -> None:
     """The rewritten file must be a finished MCAP holding every message that was read."""
     from mcap.reader import SeekingReader
@@ -909,7 +943,7 @@ def _check_rewrite(path: pathlib.Path, count: int) -> None:
 
 
 def reindex(directory, *, compression: str = 'zstd', chunk_size: int = DEFAULT_CHUNK_SIZE,
-            keep_original: bool = False) -> Dict[str, Any]:
+            keep_original: bool = False, salvage: bool = False) -> Dict[str, Any]:
     """Rebuild ``metadata.yaml`` of a bag from its MCAP file(s) alone, and repair the files.
 
     A finished file whose schemas are current is only read. An unfinished one (writer killed:
@@ -931,6 +965,10 @@ def reindex(directory, *, compression: str = 'zstd', chunk_size: int = DEFAULT_C
     keep_original : bool
         Keep a rewritten file as ``<file>.unfinished`` (or ``<file>.orig`` for a finished
         file whose schemas were upgraded) next to its rewrite.
+    salvage : bool
+        For a file with corrupt chunks (CRC mismatch, undecodable compression): rewrite it
+        with every intact record and drop the corrupt ones (their messages are lost), instead
+        of refusing. ``keep_original`` keeps the damaged file as ``<file>.orig``.
 
     Returns
     -------
@@ -944,8 +982,8 @@ def reindex(directory, *, compression: str = 'zstd', chunk_size: int = DEFAULT_C
     BagBusyError
         The bag is being recorded.
     ValueError
-        A file that is not MCAP (or cut inside its header), or a corrupt (not merely
-        truncated) record or chunk.
+        A file that is not MCAP (or cut inside its header), or (without ``salvage``) a corrupt
+        (not merely truncated) record or chunk.
     """
     directory = pathlib.Path(directory)
     if directory.is_file() and directory.suffix == '.mcap':
@@ -966,10 +1004,10 @@ def reindex(directory, *, compression: str = 'zstd', chunk_size: int = DEFAULT_C
         try:
             for path in paths:
                 finished = is_finished(path)
-                rewrite = not finished or _needs_upgrade(path)
+                rewrite = not finished or salvage or _needs_upgrade(path)
                 out_path = path.with_name(path.name + '.reindex')
                 entry, distro = _rewrite_file(path, out_path, compression_type, chunk_size,
-                                              topics, custom, distro, rewrite)
+                                              topics, custom, distro, rewrite, salvage)
                 files.append(entry)
                 if rewrite:
                     rewritten.append((path, out_path, finished))
