@@ -129,6 +129,10 @@ def test_foxglove_decodes_an_old_bag_after_reindex(tmp_path, foxglove, install_e
     assert out.returncode == 0, out.stderr
     _assert_decodes(foxglove, bag)
     assert list(read_messages(bag)) == before  # times, bytes, sequence: all kept
+    from rosbags.highlevel import AnyReader
+    with AnyReader([bag]) as reader:  # and the other independent reader still decodes it
+        decoded = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages()]
+    assert len(decoded) == len(messages)
     meta = read_metadata(bag)
     assert meta == meta_before
     assert not list(bag.glob('*.reindex'))
