@@ -306,6 +306,99 @@ def test_recorder_uses_sim_time_in_process(tmp_path, graph):
     assert read_metadata(bag)['starting_time']['nanoseconds_since_epoch'] == 42 * 10 ** 9
 
 
+def test_recorder_syncs_after_the_clock_stops(tmp_path, graph, install_exe):
+    """use_sim_time, one /clock, then a burst: every message is synced (steady sync timer),
+    so a SIGKILL afterwards loses nothing."""
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import String
+
+    n = 50
+    node = graph.node('talker')
+    clock_pub = node.create_publisher(Clock, '/clock', _durable(1))
+    pub = node.create_publisher(String, 'chatter', _durable(n))
+    bag = tmp_path / 'stopped_clock'
+    proc = _recorder(install_exe, bag, ['chatter'], ['std_msgs/msg/String'],
+                     'use_sim_time:=true')
+    try:
+        _wait_matched([pub])
+        clock = Clock()
+        clock.clock.sec = 5
+        clock_pub.publish(clock)  # the last /clock: sim time stands still from here
+        for i in range(n):
+            pub.publish(String(data=str(i)))
+        wait_for(lambda: metadata_count(bag) == n, 15, f'a sync covering all {n} messages')
+    finally:
+        code = stop_process(proc, signal.SIGKILL)
+    assert code == -signal.SIGKILL
+    assert reindex(bag)['message_count'] == n
+    assert [m.data for _, _, m in _rosbags_messages(bag)] == [str(i) for i in range(n)]
+
+
+def test_recorder_discovers_before_the_first_clock(tmp_path, graph, install_exe):
+    """use_sim_time and no /clock at all: the recorder still discovers the type of a topic,
+    subscribes and syncs (its timers do not wait for sim time)."""
+    from std_msgs.msg import String
+
+    n = 20
+    node = graph.node('talker')
+    pub = node.create_publisher(String, 'chatter', _durable(n))
+    for i in range(n):  # published before the recorder exists: transient_local delivers them
+        pub.publish(String(data=str(i)))
+    bag = tmp_path / 'no_clock'
+    proc = _recorder(install_exe, bag, ['chatter'], None, 'use_sim_time:=true')
+    try:
+        _wait_matched([pub])
+        wait_for(lambda: metadata_count(bag) == n, 15, f'all {n} messages synced')
+    finally:
+        code = stop_process(proc)
+    assert code == 0, process_log(proc)
+    assert [m.data for _, _, m in _rosbags_messages(bag)] == [str(i) for i in range(n)]
+    assert {m.log_time for m in read_messages(bag)} == {0}  # sim time before any /clock
+
+
+def test_a_flood_on_one_topic_does_not_starve_the_others_at_stop(tmp_path, graph):
+    """At stop the recorder takes what the middleware holds: a flood backlog on the first topic
+    (more than the drain's time budget) must not leave the messages of the next topic untaken
+    (that is how a flood of wrong-stamp commands cost plant/command ticks at the end of a run)."""
+    from rclpy.duration import Duration
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import String
+
+    from improper_mixer.bag.recorder import Recorder
+
+    flood_n, steady_n = 4000, 40
+    bag = tmp_path / 'flood'
+    recorder = Recorder(context=graph.context, namespace='/ns', parameter_overrides=[
+        Parameter('bag', value=str(bag)), Parameter('topics', value=['flood', 'plant/command']),
+        Parameter('types', value=['std_msgs/msg/String'] * 2), Parameter('depth', value=flood_n)])
+    node = graph.node('talker', namespace='/ns')
+    flood = node.create_publisher(String, 'flood', _durable(flood_n))
+    steady = node.create_publisher(String, 'plant/command', _durable(steady_n))
+    try:
+        _wait_matched([flood, steady])
+        msg = String(data='x' * 16)
+        for i in range(flood_n):  # the recorder does not spin: all of it waits in its readers
+            flood.publish(msg)
+            if i % 100 == 0:
+                steady.publish(String(data=str(i // 100)))
+        assert flood.wait_for_all_acked(Duration(seconds=60))
+        assert steady.wait_for_all_acked(Duration(seconds=60))
+        start = time.monotonic()
+        recorder.drain(timeout=0.05)  # less than the flood needs: the budget must be shared
+        drain_s = time.monotonic() - start
+        taken = {name: t['message_count'] for name, t in recorder.writer.topics.items()}
+    finally:
+        recorder.destroy_node()  # drains the rest and closes the bag
+    assert taken.get('/ns/plant/command', 0) == steady_n, taken
+    counts = {t.name: t.message_count for t in bag_info(bag, from_files=True).topics}
+    assert counts['/ns/plant/command'] == steady_n, counts
+    assert [m.data for t, _, m in _rosbags_messages(bag) if t == '/ns/plant/command'] == \
+        [str(i) for i in range(steady_n)]
+    assert counts['/ns/flood'] == flood_n  # the rest at close, within its budget
+    print(f'\nflood at stop: {taken["/ns/flood"]} of {flood_n} flood messages and all '
+          f'{steady_n} plant/command taken in a {drain_s:.2f} s drain')
+
+
 @pytest.mark.parametrize('params,needle', [
     ([], "'topics' is required"),
     (['topics:=[a,b]', 'types:=[std_msgs/msg/String]'], 'one entry per topic'),

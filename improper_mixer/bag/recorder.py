@@ -29,13 +29,19 @@ run_parameters : str
 sync_interval : float
     Seconds between two syncs of the bag (chunk finished, fsync, ``metadata.yaml``).
 
+The sync and discovery timers run on the steady clock whatever ``use_sim_time`` says, so the
+recorder subscribes before the first ``/clock`` and keeps syncing after the last one.
+While it records, the bag directory is locked (see :class:`~improper_mixer.bag.writer.BagWriter`):
+``improper-mixer-bag reindex`` refuses it until the recorder has exited.
+
 Log time (and publish time) is the receive time on the node clock: ``/clock`` when
 ``use_sim_time`` is true, else the system time. (The middleware's source/reception timestamps are
 not used: rclpy 7.1.6's EventsExecutor fails on callbacks that take a MessageInfo.)
 Under a standard rclpy executor each callback also takes every further message the middleware
 holds (``Subscription.handle.take_message``), which multiplies the rate the node keeps up with;
 the EventsExecutor takes messages itself. SIGINT/SIGTERM drain what the middleware already
-holds and close the bag cleanly.
+holds (the topics taking turns, so a flooded one cannot use up the drain's time) and close the
+bag cleanly.
 """
 from __future__ import annotations
 
@@ -49,6 +55,7 @@ from typing import Dict, List, Optional
 import rclpy
 import yaml
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -61,7 +68,11 @@ from .writer import DEFAULT_CHUNK_SIZE, BagWriter
 __all__ = ['Recorder', 'main']
 
 _IGNORED = ('/rosout', '/parameter_events')
-_DRAIN_LIMIT = 10000  # messages taken per callback before the executor gets control back
+# Messages taken per callback before the executor gets control back: enough to make the
+# executor's per-callback cost negligible, few enough (tens of ms) that a flooded topic does
+# not hold up the others' callbacks for long.
+_DRAIN_LIMIT = 1000
+DISCOVERY_PERIOD = 0.1  # s between two graph queries while topics wait for a publisher
 
 
 def _take(subscription) -> Optional[bytes]:
@@ -155,8 +166,14 @@ class Recorder(Node):
             sync_interval=float(self.get_parameter('sync_interval').value))
         self._closed = False
         self._subscribe_known()
+        # Steady time, not the node clock: under use_sim_time a ROS-time timer fires only while
+        # /clock advances, so nothing would be discovered before the first /clock and nothing
+        # synced after the last one (a crash then loses everything since).
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         period = max(0.05, min(0.5, self.writer.sync_interval))
-        self._timer = self.create_timer(period, self._on_timer)
+        self._timer = self.create_timer(period, self._on_sync_timer, clock=self._steady)
+        self._discovery_timer = self.create_timer(DISCOVERY_PERIOD, self._on_discovery_timer,
+                                                  clock=self._steady)
         self.get_logger().info(f'recording to {self.writer.directory}: '
                                f"{'all topics' if self._record_all else sorted(self._topics)}")
 
@@ -220,7 +237,7 @@ class Recorder(Node):
         if offers:
             self._add_topic(topic, offers)
         writer = self.writer
-        clock = self.get_clock()
+        clock = self.get_clock().handle  # Clock.now() builds a Time object: 3x the cost
 
         def on_message(data, topic=topic):
             if not topic.added:
@@ -235,7 +252,9 @@ class Recorder(Node):
                 handle_one(taken)
 
         def handle_one(data, name=topic.name):
-            writer.write(name, data, clock.now().nanoseconds)
+            with clock:
+                now = clock.get_now().nanoseconds
+            writer.write(name, data, now)
 
         topic.handle = handle_one
         topic.subscription = self.create_subscription(
@@ -267,30 +286,39 @@ class Recorder(Node):
                 self.get_logger().error(f'cannot record {topic.name}: {exc}')
                 topic.subscription = False
 
-    def _on_timer(self) -> None:
+    def _on_discovery_timer(self) -> None:
         if self._closed:
             return
         if self._record_all or any(t.subscription is None for t in self._topics.values()):
             self._subscribe_known()
-        self.writer.maybe_sync()
+
+    def _on_sync_timer(self) -> None:
+        if not self._closed:
+            self.writer.maybe_sync()
 
     # --------------------------------------------------------------------- closing
     def drain(self, timeout: float = 2.0) -> int:
-        """Take and write the messages the middleware already holds (for at most ``timeout``
-        seconds, in case publishers keep going); returns how many."""
+        """Take and write the messages the middleware already holds; returns how many.
+
+        The topics take turns, one message each per round, until every one is empty or
+        ``timeout`` seconds have passed (publishers may keep going): a flooded topic then
+        cannot use up the time while the messages of the others stay untaken.
+        """
         taken_total = 0
         deadline = time.monotonic() + timeout
-        for topic in self._topics.values():
-            if not topic.subscription:
-                continue
-            while time.monotonic() < deadline:
+        pending = [t for t in self._topics.values() if t.subscription]
+        while pending and time.monotonic() < deadline:
+            still = []
+            for topic in pending:
                 taken = _take(topic.subscription)
                 if taken is None:
-                    break
+                    continue
                 if not topic.added:
                     self._add_topic(topic, [])
                 topic.handle(taken)
                 taken_total += 1
+                still.append(topic)
+            pending = still
         return taken_total
 
     def close(self) -> None:
@@ -337,7 +365,7 @@ def main(args=None) -> int:
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ValueError, FileExistsError, NotADirectoryError) as exc:
+    except (ValueError, OSError) as exc:  # bad parameter, bag busy/existing/not writable
         print(f'recorder: error: {exc}', file=sys.stderr)
         code = 2
     finally:
