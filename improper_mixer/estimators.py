@@ -35,11 +35,18 @@ import numpy as np
 from .policy import softmax
 
 __all__ = ['GradientEstimator', 'ExactGradient', 'GradEst', 'ScoreFunction', 'ESTIMATORS', 'ROLLOUT_ESTIMATORS',
-           'EpisodeResults', 'unit_sphere']
+           'SOFTMAX_ESTIMATORS', 'BANDIT_LEARNERS', 'EpisodeResults', 'unit_sphere', 'tick_probabilities',
+           'reward_to_go', 'baseline_features', 'fit_baseline', 'solve_baseline', 'controller_advantages', 'natural_gradient', 'importance_weights']
 
 # The names of the ``estimator`` setting, in one place. ``exact`` needs a gradient oracle (finite
 # MDPs only); every other one learns from rollouts, so a mixer on a plant can run it.
-ESTIMATORS = ('exact', 'paper', 'two-sided', 'score')
+# ``natural`` is the natural policy gradient learner (:class:`improper_mixer.learners.NaturalPG`),
+# ``exp3``, ``ucb1`` and ``projection-free`` are bandits over the controllers as arms (one
+# controller per episode; :class:`~improper_mixer.learners.Exp3`, :class:`~improper_mixer.learners.UCB1`,
+# :class:`~improper_mixer.learners.ProjectionFreePG`, Algorithm 2).
+SOFTMAX_ESTIMATORS = ('exact', 'paper', 'two-sided', 'score')
+BANDIT_LEARNERS = ('exp3', 'ucb1', 'projection-free')
+ESTIMATORS = SOFTMAX_ESTIMATORS + ('natural',) + BANDIT_LEARNERS
 ROLLOUT_ESTIMATORS = tuple(e for e in ESTIMATORS if e != 'exact')
 
 
@@ -345,3 +352,175 @@ class ScoreFunction(GradientEstimator):
             togo = togo - (togo.sum(axis=-2, keepdims=True) - togo) / (n - 1)
         # sum over the ticks, mean over the episodes
         return (scores * togo[..., None]).sum(axis=-2).mean(axis=-2)
+
+
+# -- natural policy gradient with per-tick credit (used by learners.NaturalPG) -------------------------
+
+def tick_probabilities(probabilities, available=None) -> np.ndarray:
+    """The distribution each tick's fresh draw came from: pi renormalised over the available controllers.
+
+    ``probabilities`` (..., M) is the mixture an episode was planned with, ``available`` (..., T, M)
+    the mask the mixer applied (None: every controller at every tick). Returns (..., T, M); a tick
+    with nothing available gets zeros. The same rule as the mixer's draw
+    (:class:`improper_mixer.mixer_core.EpisodePlayer`), so the score of a masked tick is exact.
+    """
+    p = np.asarray(probabilities, dtype=np.float64)[..., None, :]
+    if available is None:
+        return p
+    avail = np.asarray(available, dtype=bool)
+    q = np.where(avail, p, 0.0)
+    tot = q.sum(axis=-1, keepdims=True)
+    q = np.divide(q, tot, out=np.zeros_like(q), where=tot > 0)
+    return np.where(avail.all(axis=-1, keepdims=True), p, q)
+
+
+def reward_to_go(rewards, gamma) -> np.ndarray:
+    """G_t = sum_{t' >= t} gamma^t' r_t' of per-tick rewards (..., T) (discounted from tick 0)."""
+    rew = np.asarray(rewards, dtype=np.float64)
+    disc = float(gamma) ** np.arange(rew.shape[-1])
+    return np.cumsum((rew * disc)[..., ::-1], axis=-1)[..., ::-1]
+
+
+def baseline_features(selections, rewards, sampled, q, gamma) -> np.ndarray:
+    """Features of tick t that do not depend on the controller drawn at t: (..., T, 3 + 2 (M - 1)).
+
+    A baseline b_t built from them keeps the score estimator unbiased (Williams 1992, Sec. 4; the
+    control variates of Greensmith, Bartlett & Baxter 2004), because each is either known before the
+    draw at t or has conditional mean zero given it:
+
+    * h_t = sum_{t' >= t} gamma^t' (the discount mass left) and h_t * t / T (a linear trend);
+    * r_{t-1} h_t, the reward-to-go if the last reward persisted (0 at t = 0): the plant's state
+      before t, as far as the rewards reveal it;
+    * the centred discounted counts of the *other* fresh draws,
+      sum_{t' != t} sampled_t' gamma^t' (1{m_t' = m} - q_t'(m)) for m < M - 1, split into the past
+      (t' < t) and the future (t' > t). A future draw is independent of the draw at t and of
+      everything before it, so its centred indicator has mean zero whatever happened at t
+      (also when the episode may end earlier because of m_t): a martingale-difference control
+      variate for the noise the other ticks' choices add to G_t.
+    """
+    sel = np.asarray(selections, dtype=np.int64)
+    horizon = sel.shape[-1]
+    m = q.shape[-1]
+    played = sel >= 0
+    fresh = (played if sampled is None else np.asarray(sampled, dtype=bool) & played).astype(np.float64)
+    disc = float(gamma) ** np.arange(horizon)
+    h = np.cumsum(disc[::-1])[::-1]
+    rew = np.asarray(rewards, dtype=np.float64)
+    last = np.concatenate([np.zeros(rew.shape[:-1] + (1,)), rew[..., :-1]], axis=-1)
+    onehot = np.zeros(sel.shape + (m,))
+    np.put_along_axis(onehot, np.clip(sel, 0, m - 1)[..., None], 1.0, axis=-1)
+    centred = (onehot - np.broadcast_to(q, onehot.shape)) * (fresh * disc)[..., None]  # (..., T, M)
+    centred = centred[..., :m - 1]
+    total = centred.sum(axis=-2, keepdims=True)
+    past = np.cumsum(centred, axis=-2) - centred
+    future = total - past - centred
+    shape = sel.shape
+    trend = np.broadcast_to(h * np.arange(horizon) / horizon, shape)
+    feats = [np.broadcast_to(h, shape), trend, last * h]
+    return np.concatenate([np.stack(feats, axis=-1), past, future], axis=-1)
+
+
+def fit_baseline(features, targets, mask, ridge: float = 1e-3) -> np.ndarray:
+    """Least-squares coefficients of the baseline b_t = features_t . beta on the masked ticks
+    (:func:`solve_baseline` of their X'X and X'y)."""
+    x = np.asarray(features, dtype=np.float64).reshape(-1, np.shape(features)[-1])
+    y = np.asarray(targets, dtype=np.float64).reshape(-1)
+    keep = np.asarray(mask, dtype=bool).reshape(-1)
+    x, y = x[keep], y[keep]
+    if len(y) < 2:
+        return np.zeros(x.shape[1])
+    return solve_baseline(x.T @ x, x.T @ y, ridge)
+
+
+def solve_baseline(xtx, xty, ridge: float = 1e-3) -> np.ndarray:
+    """beta = (X'X + D)^-1 X'y, ridge-regularised (``ridge`` times each feature's own X'X diagonal)
+    so that a feature that never varies (the counts with a single controller) gets a zero
+    coefficient. Zeros if the solve fails."""
+    xtx = np.asarray(xtx, dtype=np.float64)
+    reg = ridge * np.maximum(np.diag(xtx), 1e-12) + 1e-12
+    try:
+        beta = np.linalg.solve(xtx + np.diag(reg), np.asarray(xty, dtype=np.float64))
+    except np.linalg.LinAlgError:
+        return np.zeros(len(xty))
+    return beta if np.all(np.isfinite(beta)) else np.zeros(len(xty))
+
+
+def importance_weights(selections, sampled, q_behaviour, q_target, clip=None) -> np.ndarray:
+    """Per-episode likelihood ratios prod_t q_target,t(m_t) / q_behaviour,t(m_t) over the fresh draws.
+
+    Importance sampling of whole trajectories (Precup, Sutton & Singh 2000): only the controller
+    draws depend on theta, so the ratio of the trajectory probabilities under two mixtures is the
+    product over the ticks where a controller was drawn, each with its own (masked) distribution.
+    ``clip`` truncates the ratios at ``clip`` (biased, bounded variance; None: ordinary IS).
+    """
+    sel = np.asarray(selections, dtype=np.int64)
+    played = sel >= 0
+    fresh = played if sampled is None else np.asarray(sampled, dtype=bool) & played
+    idx = np.clip(sel, 0, q_target.shape[-1] - 1)[..., None]
+    qt = np.take_along_axis(np.broadcast_to(q_target, sel.shape + q_target.shape[-1:]), idx, -1)[..., 0]
+    qb = np.take_along_axis(np.broadcast_to(q_behaviour, sel.shape + q_behaviour.shape[-1:]), idx, -1)[..., 0]
+    with np.errstate(divide='ignore', invalid='ignore'):
+        logr = np.where(fresh, np.log(qt) - np.log(qb), 0.0)
+    w = np.exp(np.sum(logr, axis=-1))
+    w = np.where(np.isfinite(w), w, 0.0)
+    return w if clip is None else np.minimum(w, float(clip))
+
+
+def natural_gradient(selections, sampled, q, credit, weights=None, damping: float = 1e-3):
+    """Natural gradient F^+ g of the softmax mixture from per-tick credit (Kakade 2001).
+
+    g = sum_j w_j sum_t sampled (e_{m_t} - q_t) c_t / sum_j w_j is the score-function estimate
+    of grad_theta V (Williams 1992) with the per-tick credit c_t = G_t - b_t, and
+    F = sum_j w_j sum_t sampled (diag q_t - q_t q_t^T) / sum_j w_j the Fisher information of the
+    same draws, known exactly from the probabilities (for i.i.d. per-tick draws at pi it is
+    T (diag pi - pi pi^T)). F is singular along the all-ones direction (softmax is invariant to
+    adding a constant), so the solve is damped by ``damping`` * tr(F) / M on the complement of 1
+    and the result is centred. For unmasked ticks F^+ g is the mean per-tick advantage of each
+    controller, sum_t 1{m_t = m} c_t / (pi_m N) centred: it does not vanish as pi_m -> 0,
+    unlike the plain gradient. Returns (direction (M,), g (M,), F (M, M)).
+    """
+    sel = np.asarray(selections, dtype=np.int64)
+    m = q.shape[-1]
+    played = sel >= 0
+    fresh = (played if sampled is None else np.asarray(sampled, dtype=bool) & played).astype(np.float64)
+    w = np.ones(sel.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+    total = w.sum()
+    if total <= 0:
+        return np.zeros(m), np.zeros(m), np.zeros((m, m))
+    onehot = np.zeros(sel.shape + (m,))
+    np.put_along_axis(onehot, np.clip(sel, 0, m - 1)[..., None], 1.0, axis=-1)
+    qq = np.broadcast_to(q, onehot.shape)
+    tick_w = fresh * w[:, None]
+    g = np.einsum('nt,ntm->m', tick_w * np.asarray(credit, dtype=np.float64), onehot - qq) / total
+    fisher = (np.einsum('nt,ntm->m', tick_w, qq)[:, None] * np.eye(m)
+              - np.einsum('nt,ntm,ntk->mk', tick_w, qq, qq)) / total
+    centre = np.eye(m) - 1.0 / m
+    lam = damping * max(np.trace(fisher), 1e-12) / m
+    direction = np.linalg.pinv(fisher + lam * centre) @ g
+    direction = centre @ direction
+    return direction, g, fisher
+
+
+def controller_advantages(selections, sampled, q, credit, probabilities, prior: float = 1.0) -> np.ndarray:
+    """Each controller's mean per-tick credit, centred under the mixture: a bounded natural direction.
+
+    A_m = sum_t sampled 1{m_t = m} c_t / (n_m + prior), n_m the fresh draws of m, then
+    A - sum_m pi_m A_m. The self-normalised counterpart of :func:`natural_gradient`'s
+    sum_t 1{m_t = m} c_t / (pi_m N): the same limit (the per-tick advantage of each controller) as
+    the draws grow, without its 1 / pi_m heavy tail when a rare controller is drawn once
+    (weighted importance sampling, Precup, Sutton & Singh 2000; Mahmood et al. 2014). ``prior``
+    pseudo-draws of zero advantage shrink a controller seen on few ticks towards the mixture.
+    Consistent, not unbiased for a fixed number of draws.
+    """
+    sel = np.asarray(selections, dtype=np.int64)
+    m = q.shape[-1]
+    played = sel >= 0
+    fresh = (played if sampled is None else np.asarray(sampled, dtype=bool) & played).astype(np.float64)
+    onehot = np.zeros(sel.shape + (m,))
+    np.put_along_axis(onehot, np.clip(sel, 0, m - 1)[..., None], 1.0, axis=-1)
+    onehot *= fresh[..., None]
+    onehot = onehot.reshape(-1, m)
+    counts = onehot.sum(axis=0)
+    sums = np.asarray(credit, dtype=np.float64).reshape(-1) @ onehot
+    adv = sums / (counts + float(prior))
+    return adv - float(np.asarray(probabilities) @ adv)

@@ -13,6 +13,12 @@ plant nor the loop, so the offline batch runner and the ROS mixer node drive the
   score-function estimator we add). The gradient estimators live in
   :mod:`improper_mixer.estimators`.
 * :class:`ProjectionFreePG`: Algorithm 2 for bandits-over-bandits, on the simplex directly.
+* :class:`NaturalPG`: natural policy gradient with per-tick credit, a learned baseline and an
+  SNR-gated step (the ``natural`` estimator), one update per episode.
+* :class:`Exp3`, :class:`UCB1`: bandits over the controllers as arms, one controller per episode.
+
+An update whose gradient or new theta is not finite is refused (:class:`DivergenceError`) and
+theta is kept, so the mixture never holds NaN probabilities.
 """
 from __future__ import annotations
 
@@ -26,7 +32,17 @@ from . import estimators as est
 from .policy import softmax, validate_probabilities, validate_theta
 from .streams import LEARNER, seed_sequence
 
-__all__ = ['RolloutPlan', 'PlanBatch', 'SoftmaxPG', 'LearnerSettings', 'ask_together', 'tell_together', 'ProjectionFreePG', 'theorem_5_1_step_size', 'make_learner']
+__all__ = ['RolloutPlan', 'PlanBatch', 'SoftmaxPG', 'LearnerSettings', 'ask_together', 'tell_together', 'ProjectionFreePG',
+           'NaturalPG', 'Exp3', 'UCB1', 'DivergenceError', 'theorem_5_1_step_size', 'make_learner']
+
+
+class DivergenceError(ValueError, FloatingPointError):
+    """An update was refused because its gradient or the new theta is not finite.
+
+    The learner keeps the theta it had (and the episodes of the refused update may be told again);
+    a ValueError so that command lines report it as a bad setting (e.g. a learning rate of 1e308),
+    a FloatingPointError for callers that catch numerical failures.
+    """
 
 
 def theorem_5_1_step_size(gamma: float) -> float:
@@ -346,10 +362,18 @@ class SoftmaxPG(_PlannedLearner):
         finite = np.isfinite(g).all(axis=-1)
         if not finite.all():
             k = int(np.argmin(finite))
-            raise FloatingPointError(f'gradient estimate is not finite: {g[k]}'
-                                     + (f' (trial {learners[k].trial})' if len(learners) > 1 else ''))
+            raise DivergenceError(f'gradient estimate is not finite: {g[k]}'
+                                  + (f' (trial {learners[k].trial})' if len(learners) > 1 else '')
+                                  + '; update refused, theta kept')
         rates = np.array([lr.learning_rate for lr in learners])[:, None]
-        new_thetas = thetas + rates * g
+        with np.errstate(over='ignore', invalid='ignore'):
+            new_thetas = thetas + rates * g
+        finite = np.isfinite(new_thetas).all(axis=-1)
+        if not finite.all():
+            k = int(np.argmin(finite))
+            raise DivergenceError(f'the update diverged: theta + {learners[k].learning_rate:g} * gradient '
+                                  f'{g[k]} is not finite' + (f' (trial {learners[k].trial})' if len(learners) > 1 else '')
+                                  + '; update refused, theta kept (lower the learning rate)')
         probs = softmax(new_thetas)
         n = results.returns.shape[-1]
         means = results.returns.mean(axis=-1) if n else np.full(len(learners), np.nan)
@@ -382,12 +406,15 @@ class ProjectionFreePG(_PlannedLearner):
         The rate constant; Theorem 5.2 needs it small compared with the reward gaps.
     """
 
-    def __init__(self, n_controllers, alpha=0.1, seed=0, trial=0):
+    def __init__(self, n_controllers, alpha=0.1, seed=0, trial=0, arm_per_episode=False, scale_returns=False):
         super().__init__(n_controllers, seed, trial)
         if not (0.0 < alpha < 1.0):
             raise ValueError(f'alpha must lie in (0, 1), got {alpha}')
         self.alpha = float(alpha)
         self.pi = np.full(self.n_controllers, 1.0 / self.n_controllers)
+        self.arm_per_episode = bool(arm_per_episode)
+        self.scale_returns = bool(scale_returns)
+        self.low = self.high = None  # range of the returns seen (scale_returns)
 
     @property
     def probabilities(self) -> np.ndarray:
@@ -401,14 +428,27 @@ class ProjectionFreePG(_PlannedLearner):
     def _make_plan(self):
         key = self.next_key
         self.next_key += 1
+        if self.arm_per_episode:
+            # m_t ~ pi_t, played for the whole episode: a one-hot plan (a round of Algorithm 2)
+            onehot = np.zeros(self.n_controllers)
+            onehot[int(self.rng.choice(self.n_controllers, p=self.pi / self.pi.sum()))] = 1.0
+            return PlanBatch(self.pi[None].copy(), onehot[None], np.array([key], dtype=np.int64))
         return PlanBatch(self.pi[None].copy(), self.pi[None].copy(), np.array([key], dtype=np.int64))
 
     def _update(self):
         results = self._told_results()
-        if results.selections is None:
-            raise ValueError('ProjectionFreePG.tell needs the selected controller (selections)')
-        m_t = int(np.asarray(results.selections[0]).ravel()[0])
+        if self.arm_per_episode:
+            m_t = int(np.argmax(self._plan.probabilities[0]))
+        else:
+            if results.selections is None:
+                raise ValueError('ProjectionFreePG.tell needs the selected controller (selections)')
+            m_t = int(np.asarray(results.selections[0]).ravel()[0])
         reward = float(results.returns[0])
+        if self.scale_returns:
+            # the return mapped to [0, 1] by the range seen so far (Algorithm 2 needs R in [0, 1])
+            self.low = reward if self.low is None else min(self.low, reward)
+            self.high = reward if self.high is None else max(self.high, reward)
+            reward = 0.5 if self.high <= self.low else (reward - self.low) / (self.high - self.low)
         if not (0.0 <= reward <= 1.0):
             raise ValueError(f'Algorithm 2 needs rewards in [0, 1], got {reward}')
         pi = self.pi
@@ -424,10 +464,448 @@ class ProjectionFreePG(_PlannedLearner):
         return self._finish_iteration(step, self.pi, self.pi, results.returns.mean(), len(results))
 
     def _params_state(self):
-        return {'pi': self.pi.tolist()}
+        return {'pi': self.pi.tolist(), 'low': self.low, 'high': self.high}
 
     def _load_params(self, params):
         self.pi = validate_probabilities(np.asarray(params['pi']), 'checkpoint pi')
+        self.low, self.high = params.get('low'), params.get('high')
+
+
+def _check_positive(value, name, integer=False, zero_ok=False):
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f'{name} must be a number, got {value!r}') from None
+    if not np.isfinite(v) or v < 0 or (v == 0 and not zero_ok) or (integer and v != int(v)):
+        what = 'integer' if integer else 'number'
+        raise ValueError(f'{name} must be a {"non-negative" if zero_ok else "positive"} finite {what}, got {value!r}')
+    return int(v) if integer else v
+
+
+def _episode_arrays(results: est.EpisodeResults, who: str):
+    """(selections, rewards, sampled, available) of told episodes; rewards default to the return
+    on the first tick (then the credit of every tick is the whole return)."""
+    if results.selections is None:
+        raise ValueError(f'{who}.tell needs the selected controllers of every episode (selections)')
+    sel = np.asarray(results.selections, dtype=np.int64)
+    if sel.ndim != 2:
+        raise ValueError(f'{who}.tell: selections must have shape (episodes, ticks), got {sel.shape}')
+    if results.rewards is not None:
+        rew = np.asarray(results.rewards, dtype=np.float64)
+        if rew.shape != sel.shape:
+            raise ValueError(f'{who}.tell: rewards have shape {rew.shape}, selections {sel.shape}')
+        if not np.all(np.isfinite(rew)):
+            raise ValueError(f'{who}.tell: rewards must be finite')
+    else:
+        rew = np.zeros(sel.shape)
+        rew[:, 0] = results.returns
+    sampled = None if results.sampled is None else np.asarray(results.sampled, dtype=bool)
+    avail = None if results.available is None else np.asarray(results.available, dtype=bool)
+    return sel, rew, sampled, avail
+
+
+class NaturalPG(_PlannedLearner):
+    """Natural policy gradient of the softmax mixture, per-tick credit, learned baseline, gated steps.
+
+    Each update plays ``episodes`` episodes at theta and moves theta along the natural gradient
+    F^+ g, where
+
+    * g = sum_t (e_{m_t} - pi_t) (G_t - b_t) is the score-function gradient with reward-to-go
+      G_t (Williams 1992), pi_t the (masked) distribution of the draw at t;
+    * F = sum_t (diag pi_t - pi_t pi_t^T) is the Fisher information of the per-tick draws, known
+      exactly from the probabilities (T (diag pi - pi pi^T) for i.i.d. draws; Kakade 2001,
+      Amari 1998), pseudo-inverted with damping because it is singular along the all-ones
+      direction (:func:`improper_mixer.estimators.natural_gradient`). F^+ g is the mean per-tick
+      advantage of each controller: unlike the plain gradient pi_m (A_m - mean) it does not vanish
+      near a corner of the simplex;
+    * b_t = features_t . beta is a baseline fitted by least squares on the ``window`` episodes told
+      before this iteration (:func:`improper_mixer.estimators.baseline_features`: discount mass
+      left, the last reward times it, centred counts of the other ticks' draws), independent of
+      this iteration's draws, so g stays unbiased (Greensmith, Bartlett & Baxter 2004).
+
+    Step rule: the direction is expressed in standard errors of its own estimate (divided by the
+    running RMS s of the credit G_t - b_t, times sqrt(ticks per update)), so one ``step_size``
+    fits a queue cost of 40 and a chain reward of 0.3; it is averaged with ``momentum`` (Polyak
+    1964) and the step is gated by the averaged direction's signal fraction
+    rho = |mean|^2 / E|d|^2: (1 - b)/(1 + b) for pure noise, 1 for a steady direction, the step
+    scaled by (rho - noise)/(1 - noise) clipped to [0, 1]. Far from an optimum the direction is
+    steady and the steps are full; at an interior optimum it is noise and the steps shrink, which
+    keeps the mixture in place without a decaying schedule (an SNR-adaptive step size in the
+    spirit of Kesten 1958's sign-change rule). A step is capped so that the second-order KL
+    divergence between the per-tick mixtures before and after it is at most ``max_kl`` (a trust
+    region, Schulman et al. 2015). With ``reuse``, the kept episodes also enter g and F,
+    weighted by their trajectory likelihood ratios under the current mixture, truncated at
+    ``reuse_clip`` and self-normalised (Precup, Sutton & Singh 2000).
+
+    Parameters
+    ----------
+    n_controllers : int
+    gamma : float in (0, 1)
+    step_size : float
+        eta (> 0), in standard errors of the direction per update.
+    episodes : int
+        Episodes per update (1: an update after every episode, as the mixer node tells them).
+    window : int
+        Earlier episodes kept for the baseline (and for reuse); 0: b_t = 0.
+    max_kl : float or None
+        Trust region on KL(pi_old || pi_new) per update; None: no cap.
+    momentum : float in [0, 1)
+        b, the averaging of the direction and of its squared norm; 0: no averaging and no gate.
+    reuse : bool
+        Also use the kept episodes in the gradient, importance-weighted.
+    reuse_clip : float
+        Truncation of the importance weights of reused episodes.
+    scale_decay : float in (0, 1]
+        Weight of the newest update in the running RMS s.
+    damping : float
+        Relative damping of F on the complement of the all-ones direction.
+    gate_power : float
+        The gate is raised to this power (0: no gate).
+    per_tick_se : bool
+        Express the direction in standard errors (True) or in credit RMS units per tick (False).
+    self_normalised : bool
+        Use each controller's mean credit (:func:`improper_mixer.estimators.controller_advantages`,
+        consistent, bounded) instead of the unbiased F^+ g.
+    prior : float
+        Pseudo-draws of the self-normalised estimate.
+    theta0, seed, trial : as :class:`SoftmaxPG`.
+    """
+
+    def __init__(self, n_controllers, gamma=0.9, step_size=0.1, episodes=1, window=20, max_kl=0.2,
+                 momentum=0.9, reuse=False, reuse_clip=2.0, scale_decay=0.05, damping=1e-3, gate_power=1.0,
+                 per_tick_se=True, self_normalised=False, prior=1.0, theta0=1.0, seed=0, trial=0):
+        super().__init__(n_controllers, seed, trial)
+        _check_gamma(gamma)
+        self.gamma = float(gamma)
+        self.step_size = _check_positive(step_size, 'step_size')
+        self.episodes = _check_positive(episodes, 'episodes', integer=True)
+        self.window = _check_positive(window, 'window', integer=True, zero_ok=True)
+        self.max_kl = None if max_kl is None else _check_positive(max_kl, 'max_kl')
+        self.reuse = bool(reuse)
+        self.reuse_clip = _check_positive(reuse_clip, 'reuse_clip')
+        self.scale_decay = _check_positive(scale_decay, 'scale_decay')
+        if self.scale_decay > 1:
+            raise ValueError(f'scale_decay must lie in (0, 1], got {scale_decay}')
+        self.damping = _check_positive(damping, 'damping', zero_ok=True)
+        theta = np.broadcast_to(np.asarray(theta0, dtype=np.float64), (self.n_controllers,)).copy()
+        self.theta = validate_theta(theta, 'theta0')
+        self.momentum = float(momentum)
+        if not (0.0 <= self.momentum < 1.0):
+            raise ValueError(f'momentum must lie in [0, 1), got {momentum}')
+        self.gate_power = _check_positive(gate_power, 'gate_power', zero_ok=True)
+        self.per_tick_se = bool(per_tick_se)
+        self.self_normalised = bool(self_normalised)
+        self.prior = _check_positive(prior, 'prior', zero_ok=True)
+        self.mean = None        # running mean of the normalised direction (momentum)
+        self.second = None      # running mean of its squared norm
+        self.scale2 = None      # running mean square of the credit
+        self.buffer = []        # earlier episodes: dicts of lists (JSON-serialisable)
+
+    @property
+    def probabilities(self) -> np.ndarray:
+        return softmax(self.theta)
+
+    def _make_plan(self):
+        n = self.episodes
+        keys = self.next_key + np.arange(n, dtype=np.int64)
+        self.next_key += n
+        probs = softmax(self.theta)
+        return PlanBatch(np.repeat(self.theta[None], n, axis=0), np.repeat(probs[None], n, axis=0), keys)
+
+    # -- the estimate ---------------------------------------------------------------------------
+    def _stack_buffer(self, horizon):
+        """The kept raw episodes (``reuse``) as arrays padded to ``horizon`` ticks, or None."""
+        raw = [ep for ep in self.buffer if 'selections' in ep]
+        if not raw:
+            return None
+        n, m = len(raw), self.n_controllers
+        sel = np.full((n, horizon), -1, dtype=np.int64)
+        rew = np.zeros((n, horizon))
+        smp = np.zeros((n, horizon), dtype=bool)
+        avail = np.ones((n, horizon, m), dtype=bool)
+        probs = np.empty((n, m))
+        for j, ep in enumerate(raw):
+            k = min(horizon, len(ep['selections']))
+            sel[j, :k] = ep['selections'][:k]
+            rew[j, :k] = ep['rewards'][:k]
+            smp[j, :k] = ep['sampled'][:k]
+            if ep.get('available') is not None:
+                avail[j, :k] = np.asarray(ep['available'], dtype=bool)[:k]
+            probs[j] = ep['probabilities']
+        return sel, rew, smp, avail, probs
+
+    def _baseline_coefficients(self, n_features):
+        """beta of the least-squares baseline over the kept episodes (their summed X'X and X'y)."""
+        if not self.buffer or not self.window:
+            return np.zeros(n_features)
+        if sum(ep['ticks'] for ep in self.buffer) < 2:
+            return np.zeros(n_features)
+        xtx = np.stack([ep['xtx'] for ep in self.buffer]).sum(axis=0)
+        xty = np.stack([ep['xty'] for ep in self.buffer]).sum(axis=0)
+        return est.solve_baseline(xtx, xty)
+
+    def estimate(self, results: est.EpisodeResults):
+        """(natural direction, plain gradient g, credit mean square, per-episode X'X, X'y) from this
+        iteration's episodes."""
+        sel, rew, sampled, avail = _episode_arrays(results, type(self).__name__)
+        horizon = sel.shape[1]
+        p = softmax(self.theta)
+        played = sel >= 0
+        fresh = played if sampled is None else sampled & played
+        q = np.broadcast_to(est.tick_probabilities(p, avail), sel.shape + (self.n_controllers,))
+        togo = est.reward_to_go(rew, self.gamma)
+        feats = est.baseline_features(sel, rew, fresh, q, self.gamma)
+        beta = self._baseline_coefficients(feats.shape[-1])
+        credit = togo - feats @ beta
+        c_sel, c_fresh, c_q, c_credit, weights = sel, fresh, q, credit, None
+        old = self._stack_buffer(horizon) if self.reuse else None
+        if old is not None:
+            osel, orew, osmp, oav, oprobs = old
+            oq_beh = est.tick_probabilities(oprobs, oav)
+            oq_now = np.broadcast_to(est.tick_probabilities(p, oav), osel.shape + (self.n_controllers,))
+            ofresh = osmp & (osel >= 0)
+            w_old = est.importance_weights(osel, ofresh, oq_beh, oq_now, clip=self.reuse_clip)
+            # a kept episode's credit under the current mixture's centring and baseline
+            ofeats = est.baseline_features(osel, orew, ofresh, oq_now, self.gamma)
+            ocredit = est.reward_to_go(orew, self.gamma) - ofeats @ beta
+            c_sel = np.concatenate([sel, osel])
+            c_fresh = np.concatenate([fresh, ofresh])
+            c_q = np.concatenate([q, oq_now])
+            c_credit = np.concatenate([credit, ocredit])
+            weights = np.concatenate([np.ones(len(sel)), w_old])
+        direction, g, _ = est.natural_gradient(c_sel, c_fresh, c_q, c_credit, weights, self.damping)
+        if self.self_normalised:
+            direction = est.controller_advantages(sel, fresh, q, credit, p, self.prior)
+        ms = float(np.sum(np.where(played, credit, 0.0) ** 2) / max(1, played.sum()))
+        x = np.where(played[..., None], feats, 0.0)
+        y = np.where(played, togo, 0.0)
+        stats = (np.einsum('ntf,ntg->nfg', x, x), np.einsum('ntf,nt->nf', x, y), played.sum(axis=1))
+        return direction, g, ms, stats
+
+    def _update(self):
+        results = self._told_results()
+        direction, g, ms, stats = self.estimate(results)
+        if not (np.all(np.isfinite(direction)) and np.isfinite(ms)):
+            raise DivergenceError(f'natural gradient estimate is not finite: {direction}; update refused, theta kept')
+        scale2 = ms if self.scale2 is None else (1 - self.scale_decay) * self.scale2 + self.scale_decay * ms
+        scale = np.sqrt(scale2) if scale2 > 0 else 1.0
+        with np.errstate(over='ignore', invalid='ignore'):
+            unit = direction / scale
+            if self.per_tick_se:
+                # in standard errors of this update's estimate: the credit's RMS over sqrt(ticks)
+                unit = unit * np.sqrt(max(1.0, float(stats[2].sum())))
+            mean, second, gate = unit, float(unit @ unit), 1.0
+            if self.momentum:
+                b = self.momentum
+                mean = unit if self.mean is None else b * self.mean + (1 - b) * unit
+                second = float(unit @ unit) if self.second is None else b * self.second + (1 - b) * float(unit @ unit)
+                # signal fraction of the averaged direction: |mean|^2 / E|d|^2 is (1-b)/(1+b) for
+                # pure noise and 1 for a constant direction; the step opens between the two
+                noise = (1 - b) / (1 + b)
+                rho = float(mean @ mean) / second if second > 0 else 0.0
+                gate = float(np.clip((rho - noise) / (1 - noise), 0.0, 1.0)) ** self.gate_power
+            if self.window and not self.buffer:
+                gate = 0.0  # no baseline yet: the first episodes only fit it
+            step = self.step_size * gate * mean
+            p = softmax(self.theta)
+            if self.max_kl is not None:
+                # second-order KL of the per-tick mixture: 0.5 d^T (diag pi - pi pi^T) d
+                kl = 0.5 * float(step @ (p * step) - (p @ step) ** 2)
+                if kl > self.max_kl:
+                    step = step * np.sqrt(self.max_kl / kl)
+            new_theta = self.theta + step
+        if not np.all(np.isfinite(new_theta)):
+            raise DivergenceError(f'the update diverged: theta + step {step} is not finite; update refused, theta kept')
+        # centred (softmax is invariant to a constant): theta stays bounded however long the run
+        new_theta = new_theta - new_theta.mean() + self.theta.mean()
+        self.theta = new_theta
+        self.scale2 = scale2
+        if self.momentum:
+            self.mean, self.second = mean, second
+        self._remember(results, stats)
+        return self._finish_iteration(direction, softmax(new_theta), new_theta, results.returns.mean(), len(results))
+
+    def _remember(self, results, stats):
+        if not self.window:
+            return
+        xtx, xty, ticks = stats
+        sel, rew, sampled, avail = _episode_arrays(results, type(self).__name__) if self.reuse else (None,) * 4
+        p = self._plan.probabilities
+        for j in range(len(xtx)):
+            ep = {'xtx': xtx[j], 'xty': xty[j], 'ticks': int(ticks[j])}
+            if self.reuse:
+                played = sel[j] >= 0
+                fresh = played if sampled is None else sampled[j] & played
+                k = max(1, int(played.sum()))  # the played ticks are a prefix of the episode
+                ep.update(selections=sel[j, :k].tolist(), rewards=rew[j, :k].tolist(), sampled=fresh[:k].tolist(),
+                          available=None if avail is None else avail[j, :k].tolist(), probabilities=p[j].tolist())
+            self.buffer.append(ep)
+        del self.buffer[:-self.window]
+
+    def _params_state(self):
+        buffer = [{k: (v.tolist() if isinstance(v, np.ndarray) else copy.deepcopy(v)) for k, v in ep.items()}
+                  for ep in self.buffer]
+        return {'theta': self.theta.tolist(), 'scale2': self.scale2, 'buffer': buffer,
+                'mean': None if self.mean is None else self.mean.tolist(), 'second': self.second}
+
+    def _load_params(self, params):
+        self.theta = validate_theta(np.asarray(params['theta']), 'checkpoint theta')
+        self.scale2 = None if params.get('scale2') is None else float(params['scale2'])
+        self.mean = None if params.get('mean') is None else np.asarray(params['mean'], dtype=np.float64)
+        self.second = None if params.get('second') is None else float(params['second'])
+        buffer = []
+        for ep in params.get('buffer', []):
+            ep = copy.deepcopy(dict(ep))
+            ep['xtx'] = np.asarray(ep['xtx'], dtype=np.float64)
+            ep['xty'] = np.asarray(ep['xty'], dtype=np.float64)
+            buffer.append(ep)
+        self.buffer = buffer
+
+
+class _ArmBandit(_PlannedLearner):
+    """Bandits over the controllers as arms: one controller plays a whole episode.
+
+    The plan of an episode is one-hot (the mixer and the offline runner play it unchanged: every
+    tick draws the planned controller), its return is the arm's reward. Returns are mapped to [0, 1]
+    by the range of the returns seen so far (the bandit algorithms assume bounded rewards; the
+    range is learnt because a plant's return scale is not known in advance).
+    """
+
+    def __init__(self, n_controllers, seed=0, trial=0):
+        super().__init__(n_controllers, seed, trial)
+        self.counts = np.zeros(self.n_controllers)
+        self.sums = np.zeros(self.n_controllers)  # of the raw returns
+        self.low = None
+        self.high = None
+
+    def _choose(self) -> int:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _make_plan(self):
+        arm = self._choose()
+        key = self.next_key
+        self.next_key += 1
+        onehot = np.zeros(self.n_controllers)
+        onehot[arm] = 1.0
+        return PlanBatch(self.theta[None].copy(), onehot[None], np.array([key], dtype=np.int64))
+
+    def _scaled(self, value):
+        lo, hi = self.low, self.high
+        return 0.5 if hi is None or hi <= lo else (value - lo) / (hi - lo)
+
+    def _update(self):
+        results = self._told_results()
+        ret = float(results.returns[0])
+        self.low = ret if self.low is None else min(self.low, ret)
+        self.high = ret if self.high is None else max(self.high, ret)
+        arm = int(np.argmax(self._plan.probabilities[0]))
+        self._learn(arm, ret)
+        self.counts[arm] += 1
+        self.sums[arm] += ret
+        step = np.zeros(self.n_controllers)
+        step[arm] = ret
+        return self._finish_iteration(step, self.probabilities, self.theta, ret, 1)
+
+    def _learn(self, arm, ret):
+        pass
+
+    def _bandit_state(self):
+        return {'counts': self.counts.tolist(), 'sums': self.sums.tolist(), 'low': self.low, 'high': self.high}
+
+    def _load_bandit_state(self, params):
+        self.counts = np.asarray(params['counts'], dtype=np.float64)
+        self.sums = np.asarray(params['sums'], dtype=np.float64)
+        self.low, self.high = params['low'], params['high']
+
+
+class Exp3(_ArmBandit):
+    """Exp3 over the controllers as arms, one arm per episode (Auer, Cesa-Bianchi, Freund & Schapire 2002).
+
+    Plays arm m with probability p_m = (1 - gamma_x) w_m / sum w + gamma_x / M and updates
+    w_m <- w_m exp(gamma_x x_hat / M) with the importance-weighted reward x_hat = x / p_m of the
+    played arm (x: the return mapped to [0, 1]). ``probabilities`` is p, the arm distribution.
+
+    Parameters
+    ----------
+    exploration : float in (0, 1]
+        gamma_x, the uniform exploration mixed into p.
+    """
+
+    def __init__(self, n_controllers, exploration=0.1, seed=0, trial=0):
+        super().__init__(n_controllers, seed, trial)
+        if not (0.0 < float(exploration) <= 1.0):
+            raise ValueError(f'exploration must lie in (0, 1], got {exploration}')
+        self.exploration = float(exploration)
+        self.log_weights = np.zeros(self.n_controllers)
+
+    @property
+    def theta(self):
+        return self.log_weights.copy()
+
+    @property
+    def probabilities(self):
+        w = softmax(self.log_weights)
+        return (1 - self.exploration) * w + self.exploration / self.n_controllers
+
+    def _choose(self):
+        return int(self.rng.choice(self.n_controllers, p=self.probabilities))
+
+    def _learn(self, arm, ret):
+        p = self.probabilities[arm]
+        x = self._scaled(ret)
+        self.log_weights[arm] += self.exploration * x / (p * self.n_controllers)
+        self.log_weights -= self.log_weights.max()
+
+    def _params_state(self):
+        return {'log_weights': self.log_weights.tolist(), **self._bandit_state()}
+
+    def _load_params(self, params):
+        self.log_weights = validate_theta(np.asarray(params['log_weights']), 'checkpoint log_weights')
+        self._load_bandit_state(params)
+
+
+class UCB1(_ArmBandit):
+    """UCB1 over the controllers as arms, one arm per episode (Auer, Cesa-Bianchi & Fischer 2002).
+
+    Plays every arm once, then argmax_m xbar_m + c sqrt(2 ln n / n_m), with xbar the mean return
+    of arm m mapped to [0, 1] by the range of the returns seen. ``probabilities`` is the one-hot of
+    the arm with the highest mean (what it would recommend now); ``theta`` the mean returns.
+
+    Parameters
+    ----------
+    exploration : float
+        c, the width of the confidence bonus (1: UCB1 as published).
+    """
+
+    def __init__(self, n_controllers, exploration=1.0, seed=0, trial=0):
+        super().__init__(n_controllers, seed, trial)
+        self.exploration = _check_positive(exploration, 'exploration', zero_ok=True)
+
+    @property
+    def theta(self):
+        return np.divide(self.sums, self.counts, out=np.zeros(self.n_controllers), where=self.counts > 0)
+
+    @property
+    def probabilities(self):
+        out = np.zeros(self.n_controllers)
+        if self.counts.min() == 0:
+            out[:] = 1.0 / self.n_controllers
+            return out
+        out[int(np.argmax(self.theta))] = 1.0
+        return out
+
+    def _choose(self):
+        if self.counts.min() == 0:
+            return int(np.argmin(self.counts))
+        means = np.array([self._scaled(x) for x in self.theta])
+        n = self.counts.sum()
+        return int(np.argmax(means + self.exploration * np.sqrt(2.0 * np.log(n) / self.counts)))
+
+    def _params_state(self):
+        return self._bandit_state()
+
+    def _load_params(self, params):
+        self._load_bandit_state(params)
 
 
 def _runs_of_same_settings(learners, eligible):
@@ -497,12 +975,37 @@ def make_learner(n_controllers: int, estimator: str = 'score', *, gamma: float =
                  learning_rate: float | None = None, seed: int = 0, trial: int = 0,
                  runs: int = 10, rollouts: int = 10, alpha: float | None = None,
                  rescale: float | None = None, episodes: int = 10, theta0=1.0,
-                 common_random_numbers: bool = True, gradient_fn=None) -> SoftmaxPG:
-    """Build a :class:`SoftmaxPG` from the names used in config files and on the command line.
+                 common_random_numbers: bool = True, gradient_fn=None,
+                 step_size: float | None = None, natural_episodes: int | None = None,
+                 window: int | None = None, max_kl: float | None = None, reuse: bool | None = None,
+                 momentum: float | None = None, exploration: float | None = None, **natural_options):
+    """Build a learner from the names used in config files and on the command line.
 
-    ``estimator`` is one of ``exact`` (needs ``gradient_fn``), ``paper`` (GradEst, Algorithm 4),
-    ``two-sided`` (antithetic GradEst with common random numbers) or ``score``.
+    ``estimator`` is one of :data:`improper_mixer.estimators.ESTIMATORS`: ``exact`` (needs
+    ``gradient_fn``), ``paper`` (GradEst, Algorithm 4), ``two-sided`` (antithetic GradEst with
+    common random numbers) or ``score`` give a :class:`SoftmaxPG`; ``natural`` a :class:`NaturalPG`
+    (``step_size``, ``natural_episodes``, ``window``, ``max_kl``, ``momentum``, ``reuse``, and any
+    other :class:`NaturalPG` keyword; ``learning_rate`` is not used); ``exp3``, ``ucb1`` a bandit over the controllers as arms (``exploration``);
+    ``projection-free`` Algorithm 2 (:class:`ProjectionFreePG`, rate ``alpha``, default 0.1) with one
+    arm per episode and returns mapped to [0, 1]. None means the default of :class:`LearnerSettings`.
     """
+    d = LearnerSettings
+    if estimator == 'natural':
+        return NaturalPG(n_controllers, gamma=gamma,
+                         step_size=d.step_size if step_size is None else step_size,
+                         episodes=d.natural_episodes if natural_episodes is None else natural_episodes,
+                         window=d.window if window is None else window,
+                         max_kl=d.max_kl if max_kl is None else (max_kl or None),
+                         reuse=d.reuse if reuse is None else reuse,
+                         momentum=d.momentum if momentum is None else momentum, theta0=theta0, seed=seed,
+                         trial=trial, **natural_options)
+    if estimator == 'exp3':
+        return Exp3(n_controllers, exploration=0.1 if exploration is None else exploration, seed=seed, trial=trial)
+    if estimator == 'ucb1':
+        return UCB1(n_controllers, exploration=1.0 if exploration is None else exploration, seed=seed, trial=trial)
+    if estimator == 'projection-free':
+        return ProjectionFreePG(n_controllers, alpha=0.1 if alpha is None else alpha, seed=seed, trial=trial,
+                                arm_per_episode=True, scale_returns=True)
     if estimator == 'exact':
         if gradient_fn is None:
             raise ValueError("estimator 'exact' needs a gradient oracle (only finite MDPs have one)")
@@ -548,6 +1051,22 @@ class LearnerSettings:
         Episodes per update of the score estimator.
     theta0 : float
         Initial weight of every controller (the paper: 1).
+    step_size : float
+        ``natural``: eta, in standard errors of the natural direction per update (the one default
+        for every scenario; ``learning_rate`` is not used by ``natural`` nor the bandits).
+    natural_episodes : int
+        ``natural``: episodes per update (1: after every episode).
+    window : int
+        ``natural``: earlier episodes the baseline is fitted on (0: no baseline).
+    max_kl : float or None
+        ``natural``: trust region, KL(pi_old || pi_new) per update at most this; None: off.
+    momentum : float
+        ``natural``: averaging of the direction that gates the step (0: plain natural gradient).
+    reuse : bool
+        ``natural``: importance-weighted reuse of the kept episodes in the gradient.
+    exploration : float or None
+        ``exp3``: the uniform exploration gamma (default 0.1); ``ucb1``: the bonus width c
+        (default 1). ``projection-free`` uses ``alpha`` (default 0.1) as Algorithm 2's rate.
     """
 
     estimator: str = 'paper'
@@ -560,12 +1079,22 @@ class LearnerSettings:
     rescale: float | None = None
     episodes: int = 10
     theta0: float = 1.0
+    step_size: float = 0.1
+    natural_episodes: int = 1
+    window: int = 20
+    max_kl: float | None = 0.2
+    momentum: float = 0.9
+    reuse: bool = False
+    exploration: float | None = None
 
     def build(self, n_controllers: int, trial: int = 0, gradient_fn=None,
-              common_random_numbers: bool = True) -> SoftmaxPG:
+              common_random_numbers: bool = True):
         """The learner these settings describe, for ``n_controllers`` base controllers."""
         return make_learner(n_controllers, self.estimator, gamma=self.gamma, learning_rate=self.learning_rate,
                             seed=self.seed, trial=trial, runs=self.runs, rollouts=self.rollouts,
                             alpha=self.alpha, rescale=self.rescale, episodes=self.episodes,
                             theta0=self.theta0, common_random_numbers=common_random_numbers,
-                            gradient_fn=gradient_fn)
+                            gradient_fn=gradient_fn, step_size=self.step_size,
+                            natural_episodes=self.natural_episodes, window=self.window,
+                            max_kl=self.max_kl, reuse=self.reuse, momentum=self.momentum,
+                            exploration=self.exploration)
