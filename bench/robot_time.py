@@ -14,7 +14,7 @@ The two-controller interior optima start from p0 = (0.9, 0.1) (theta0 = log p0; 
 theta = (1, 1) is already (nearly) optimal there), the corners from the paper's theta = 1.
 
 A seed has *reached* the target at the first update from which the target holds at every later
-update for ``HOLD`` more plant ticks; its figure is the plant ticks used up to that update.
+update for ``HOLD`` more plant ticks (20,000; --quick 10,000); its figure is the plant ticks used up to that update.
 Seeds not there by the cap are censored (counted as the cap; a ratio over a censored figure is a
 bound, flagged in the output).
 
@@ -62,15 +62,17 @@ P0 = (0.9, 0.1)
 #: today's estimators' learning rates, the best of a small sweep per scenario (favours them)
 TUNED = {
     'queues-equal': {'two-sided': 3e-3, 'score': 3e-3},
-    'queues-unequal': {'two-sided': 3e-3, 'score': 3e-3},
-    'queues-lqf': {'two-sided': 3e-3, 'score': 3e-3},
-    'path-graph': {'two-sided': 3e-3, 'score': 3e-3},
-    'cartpole-asymmetric': {'two-sided': 0.1, 'score': 0.1},
+    'queues-unequal': {'two-sided': 1e-3, 'score': 1e-3},
+    'queues-lqf': {'two-sided': 0.1, 'score': 0.1},
+    'path-graph': {'two-sided': 0.1, 'score': 0.01},
+    'cartpole-asymmetric': {'two-sided': 0.3, 'score': 0.3},
     'chain-mdp': {'two-sided': 0.1, 'score': 0.1},
 }
 #: per seed: plant ticks before unsettled seeds are censored (full, --quick)
-CAP = {'paper': (1_000_000, 300_000), 'default': (400_000, 150_000)}
-HOLD = 50_000
+CAP = {'paper': (1_000_000, 300_000), 'two-sided': (400_000, 150_000), 'score': (400_000, 150_000),
+       'default': (60_000, 30_000)}
+#: a seed has reached the target once it held for this many more plant ticks (full, --quick)
+HOLD = (20_000, 10_000)
 
 
 class Target:
@@ -203,7 +205,8 @@ def main(argv=None):
     for item in args.set:
         k, _, v = item.partition('=')
         overrides[k] = json.loads(v)
-    out = {'seeds': seeds, 'hold_ticks': HOLD, 'quick': bool(args.quick), 'new_method': NEW,
+    hold = HOLD[1 if args.quick else 0]
+    out = {'seeds': seeds, 'hold_ticks': hold, 'quick': bool(args.quick), 'new_method': NEW,
            'new_settings': method_settings(NEW, 'chain-mdp')[0], 'scenarios': {}}
     t_all = time.perf_counter()
     for name in scenarios:
@@ -214,7 +217,7 @@ def main(argv=None):
         for method in methods:
             t1 = time.perf_counter()
             cap = CAP.get(method, CAP['default'])[1 if args.quick else 0]
-            res[method] = run(name, target, method, seeds, cap, HOLD, overrides if method == NEW else None)
+            res[method] = run(name, target, method, seeds, cap, hold, overrides if method == NEW else None)
             r = res[method]
             cens = f'  {r["censored"]}/{seeds} censored at {cap:,}' if r['censored'] else ''
             print(f'  {method:16s} ticks median {r["median"]:>10,.0f}  IQR [{r["q25"]:>9,.0f}, {r["q75"]:>9,.0f}]'

@@ -559,8 +559,16 @@ class NaturalPG(_PlannedLearner):
         Weight of the newest update in the running RMS s.
     damping : float
         Relative damping of F on the complement of the all-ones direction.
+    gate : {'signal', 'james-stein'}
+        How the averaged direction opens the step: its signal fraction (default) or positive-part
+        James-Stein shrinkage with threshold ``gate_width`` (opens faster on a strong signal,
+        holds an interior optimum less tightly).
+    gate_width : float
+        The James-Stein threshold, in noise variances of the average.
     gate_power : float
         The gate is raised to this power (0: no gate).
+    follow_mean : bool
+        Step along the averaged direction (True) or the current one, gated (False).
     per_tick_se : bool
         Express the direction in standard errors (True) or in credit RMS units per tick (False).
     self_normalised : bool
@@ -571,9 +579,9 @@ class NaturalPG(_PlannedLearner):
     theta0, seed, trial : as :class:`SoftmaxPG`.
     """
 
-    def __init__(self, n_controllers, gamma=0.9, step_size=0.1, episodes=1, window=20, max_kl=0.2,
+    def __init__(self, n_controllers, gamma=0.9, step_size=0.05, episodes=1, window=20, max_kl=0.2,
                  momentum=0.9, reuse=False, reuse_clip=2.0, scale_decay=0.05, damping=1e-3, gate_power=1.0,
-                 per_tick_se=True, self_normalised=False, prior=1.0, theta0=1.0, seed=0, trial=0):
+                 gate='signal', gate_width=4.0, follow_mean=True, per_tick_se=True, self_normalised=False, prior=1.0, theta0=1.0, seed=0, trial=0):
         super().__init__(n_controllers, seed, trial)
         _check_gamma(gamma)
         self.gamma = float(gamma)
@@ -593,7 +601,12 @@ class NaturalPG(_PlannedLearner):
         if not (0.0 <= self.momentum < 1.0):
             raise ValueError(f'momentum must lie in [0, 1), got {momentum}')
         self.gate_power = _check_positive(gate_power, 'gate_power', zero_ok=True)
+        if gate not in ('signal', 'james-stein'):
+            raise ValueError(f"gate must be 'signal' or 'james-stein', got {gate!r}")
+        self.gate = gate
+        self.gate_width = _check_positive(gate_width, 'gate_width', zero_ok=True)
         self.per_tick_se = bool(per_tick_se)
+        self.follow_mean = bool(follow_mean)
         self.self_normalised = bool(self_normalised)
         self.prior = _check_positive(prior, 'prior', zero_ok=True)
         self.mean = None        # running mean of the normalised direction (momentum)
@@ -676,7 +689,8 @@ class NaturalPG(_PlannedLearner):
         direction, g, _ = est.natural_gradient(c_sel, c_fresh, c_q, c_credit, weights, self.damping)
         if self.self_normalised:
             direction = est.controller_advantages(sel, fresh, q, credit, p, self.prior)
-        ms = float(np.sum(np.where(played, credit, 0.0) ** 2) / max(1, played.sum()))
+        with np.errstate(over='ignore', invalid='ignore'):
+            ms = float(np.sum(np.where(played, credit, 0.0) ** 2) / max(1, played.sum()))
         x = np.where(played[..., None], feats, 0.0)
         y = np.where(played, togo, 0.0)
         stats = (np.einsum('ntf,ntg->nfg', x, x), np.einsum('ntf,nt->nf', x, y), played.sum(axis=1))
@@ -699,14 +713,24 @@ class NaturalPG(_PlannedLearner):
                 b = self.momentum
                 mean = unit if self.mean is None else b * self.mean + (1 - b) * unit
                 second = float(unit @ unit) if self.second is None else b * self.second + (1 - b) * float(unit @ unit)
-                # signal fraction of the averaged direction: |mean|^2 / E|d|^2 is (1-b)/(1+b) for
-                # pure noise and 1 for a constant direction; the step opens between the two
-                noise = (1 - b) / (1 + b)
-                rho = float(mean @ mean) / second if second > 0 else 0.0
-                gate = float(np.clip((rho - noise) / (1 - noise), 0.0, 1.0)) ** self.gate_power
+                noise = (1 - b) / (1 + b)  # |mean|^2 / E|d|^2 of an exponential average of pure noise
+                size = float(mean @ mean)
+                if self.gate == 'signal':
+                    # signal fraction rho = |mean|^2 / E|d|^2: `noise` for pure noise, 1 for a
+                    # steady direction; the step opens linearly between the two
+                    rho = size / second if second > 0 else 0.0
+                    gate = float(np.clip((rho - noise) / (1 - noise), 0.0, 1.0))
+                else:
+                    # positive-part James-Stein shrinkage: the step opens when |mean|^2 stands
+                    # ``gate_width`` times above the average's own noise variance
+                    spread = max(second - size, 0.0) * noise
+                    gate = float(np.clip(1.0 - self.gate_width * spread / size, 0.0, 1.0)) if size > 0 else 0.0
+                gate = gate ** self.gate_power
+                if self.iteration + 1 < round(1.0 / (1.0 - b)):
+                    gate = 0.0  # the averages need about 1 / (1 - b) updates to mean anything
             if self.window and not self.buffer:
                 gate = 0.0  # no baseline yet: the first episodes only fit it
-            step = self.step_size * gate * mean
+            step = self.step_size * gate * (mean if self.follow_mean else unit)
             p = softmax(self.theta)
             if self.max_kl is not None:
                 # second-order KL of the per-tick mixture: 0.5 d^T (diag pi - pi pi^T) d
@@ -1079,7 +1103,7 @@ class LearnerSettings:
     rescale: float | None = None
     episodes: int = 10
     theta0: float = 1.0
-    step_size: float = 0.1
+    step_size: float = 0.05
     natural_episodes: int = 1
     window: int = 20
     max_kl: float | None = 0.2
