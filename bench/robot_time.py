@@ -236,11 +236,18 @@ def main(argv=None):
             new = max(res[NEW]['median'], 1.0)
             entry['current_best'] = best
             entry['ratio_current_best_over_new'] = res[best]['median'] / new
-            entry['ratio_is_bound'] = bool(res[best]['censored'] > seeds // 2 or res[NEW]['censored'] > seeds // 2)
+            # a censored median is a lower bound on that method's ticks: over a censored new method
+            # the ratio is an upper bound, over a censored baseline a lower bound
+            new_cens, best_cens = res[NEW]['censored'] > seeds // 2, res[best]['censored'] > seeds // 2
+            entry['ratio_is_bound'] = bool(new_cens or best_cens)
+            entry['ratio_bound'] = ('unknown' if new_cens and best_cens else 'upper' if new_cens
+                                    else 'lower' if best_cens else None)
         if 'paper' in res and NEW in res:
             entry['ratio_paper_over_new'] = res['paper']['median'] / max(res[NEW]['median'], 1.0)
         out['scenarios'][name] = entry
         ratios = ', '.join(f'{k} {v:.1f}x' for k, v in entry.items() if k.startswith('ratio_') and isinstance(v, float))
+        if entry.get('ratio_bound'):
+            ratios += f" (current best / new is a {entry['ratio_bound']} bound: censored medians)"
         print(f'  {ratios}   [{time.perf_counter() - t0:.0f} s]', flush=True)
     ratios = [e.get('ratio_current_best_over_new') for e in out['scenarios'].values()]
     out['target_ratio'] = 10.0

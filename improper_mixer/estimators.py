@@ -25,6 +25,15 @@ batch of trials. ``plan(theta, rng)`` and ``gradient(theta, results, gamma)`` ar
   sampled: grad log P(trajectory) = sum_t (e_{m_t} - pi) because only the controller draws depend
   on theta. With reward-to-go and a leave-one-out baseline it is unbiased for the gradient of the
   truncated return and needs no perturbation at all.
+
+Building blocks of the natural-gradient learner (:class:`improper_mixer.learners.NaturalPG`,
+estimator name ``natural``), each usable one episode at a time or on a stacked batch:
+:func:`tick_probabilities` (the masked per-tick draw distribution), :func:`reward_to_go`,
+:func:`baseline_features` / :func:`fit_baseline` / :func:`solve_baseline` (a least-squares
+baseline from what is known before each draw and the other ticks' centred draws),
+:func:`natural_gradient` (F^+ g with the exact Fisher information of the per-tick draws),
+:func:`controller_advantages` (its self-normalised, bounded counterpart) and
+:func:`importance_weights` (trajectory likelihood ratios for reusing earlier episodes).
 """
 from __future__ import annotations
 

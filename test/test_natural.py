@@ -71,9 +71,8 @@ def test_score_gradient_with_the_learned_baseline_is_unbiased(name):
         rows = slice(i * per, (i + 1) * per)
         _, g, _ = est.natural_gradient(data.selections[rows], data.sampled[rows], q[rows], credit[rows])
         _, g0, _ = est.natural_gradient(data.selections[rows], data.sampled[rows], q[rows], togo[rows])
-        n_ticks = data.sampled[rows].sum() / per
-        grads.append(g * per * n_ticks / n_ticks)  # natural_gradient averages over episodes
-        plain.append(g0)
+        grads.append(g * per)  # natural_gradient averages over the episodes: the batch's sum
+        plain.append(g0 * per)
     grads, plain = np.array(grads), np.array(plain)
     mean, se = grads.mean(axis=0), grads.std(axis=0, ddof=1) / np.sqrt(n_est)
     print(f'\n[{name}] g with baseline {np.round(mean, 5)} +- {np.round(se, 5)} vs grad V {np.round(grad, 5)}; '
@@ -96,8 +95,7 @@ def test_natural_direction_is_unbiased_for_the_natural_gradient():
     n_est, per = 400, 5
     data = play(mdp, controllers, p, n_est * per, T, seed=3)
     q, togo, _ = batch_parts(data, p, mdp.gamma)
-    loo = togo.mean(axis=0)  # a fixed baseline (any constant per tick keeps it unbiased up to 1/n)
-    fit = play(mdp, controllers, p, 400, T, seed=4)
+    fit = play(mdp, controllers, p, 400, T, seed=4)  # a per-tick baseline from independent episodes
     base = est.reward_to_go(fit.rewards, mdp.gamma).mean(axis=0)
     dirs = np.array([est.natural_gradient(data.selections[i * per:(i + 1) * per], data.sampled[i * per:(i + 1) * per],
                                           q[i * per:(i + 1) * per], (togo - base)[i * per:(i + 1) * per])[0]
@@ -106,7 +104,6 @@ def test_natural_direction_is_unbiased_for_the_natural_gradient():
     mean, se = dirs.mean(axis=0), dirs.std(axis=0, ddof=1) / np.sqrt(n_est)
     print(f'\nF^+ g {np.round(mean, 5)} +- {np.round(se, 5)} vs F^+ grad V {np.round(truth, 5)}')
     assert np.all(np.abs(mean - truth) <= 4 * se)
-    assert loo.shape == (T,)
 
 
 def test_natural_direction_is_the_centred_per_tick_advantage():
