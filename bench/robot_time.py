@@ -203,8 +203,14 @@ def main(argv=None):
         return 2
     overrides = {}
     for item in args.set:
-        k, _, v = item.partition('=')
-        overrides[k] = json.loads(v)
+        k, sep, v = item.partition('=')
+        try:
+            if not sep or not k:
+                raise ValueError
+            overrides[k] = json.loads(v)
+        except ValueError:
+            print(f'robot_time: error: --set expects KEY=JSON_VALUE (e.g. step_size=0.1), got {item!r}', file=sys.stderr)
+            return 2
     hold = HOLD[1 if args.quick else 0]
     out = {'seeds': seeds, 'hold_ticks': hold, 'quick': bool(args.quick), 'new_method': NEW,
            'new_settings': method_settings(NEW, 'chain-mdp')[0], 'scenarios': {}}
