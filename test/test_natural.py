@@ -370,3 +370,49 @@ def test_a_diverging_update_is_refused_and_theta_kept():
         nat.tell([1.0], selections=[[0, 1, 0]], rewards=[[np.nan, 0.0, 0.0]])
     with pytest.raises(ValueError, match='selections'):
         nat.tell([1.0])
+
+
+# -- the mixer's per-tick path ---------------------------------------------------------------------
+
+def play_like_the_mixer(learner, n_iterations, seed, T, dwell):
+    """Drive a learner one episode and one tick at a time through EpisodePlayer (the mixer node's
+    logic), on the chain with the plant stream a lockstep simulator draws (block k at reset k)."""
+    from improper_mixer.mixer_core import EpisodePlayer
+    from improper_mixer.streams import EpisodeStream
+    mdp = chain_mdp(0.9)
+    _, ctrls = chain_controllers()
+    plant_stream = EpisodeStream(seed, PLANT, mdp.start_noise_dim + T * mdp.step_noise_dim)
+    player = EpisodePlayer(2, T, 0.9, seed, dwell)
+    thetas, resets = [], 0
+    while learner.iteration < n_iterations:
+        player.begin(learner.ask())
+        plant_stream.start(resets)
+        state = mdp.reset(plant_stream.draw(mdp.start_noise_dim)[None], np.array([resets]))
+        resets += 1
+        while True:
+            m = player.select()
+            state, r, term = mdp.step(ctrls[m].act(state), plant_stream.draw(mdp.step_noise_dim)[None])
+            if player.record(float(r[0]), bool(term[0])):
+                break
+        if player.tell(learner) is not None:
+            thetas.append(learner.theta.copy())
+    return np.array(thetas)
+
+
+@pytest.mark.parametrize('name,dwell', [('natural', 1), ('natural', 2), ('ucb1', 1), ('exp3', 1),
+                                        ('projection-free', 1)])
+def test_mixer_tick_loop_reproduces_the_offline_runner(name, dwell):
+    """The mixer's tick-by-tick play and the batched offline runner give the same theta, bit for bit."""
+    T, seed, iterations = 40, 11, 40 if name == 'natural' else 12
+    kw = dict(gamma=0.9, seed=seed, natural_episodes=2, theta0=np.log([0.8, 0.2]) if name == 'natural' else 0.0)
+    offline = make_learner(2, name, **kw)
+    mdp = chain_mdp(0.9)
+    _, ctrls = chain_controllers()
+    runner = OfflineRunner(mdp, ctrls, T, 0.9, seed=seed, dwell_ticks=dwell)
+    reference = []
+    for _ in range(iterations):
+        runner.iterate([offline])
+        reference.append(offline.theta.copy())
+    online = play_like_the_mixer(make_learner(2, name, **kw), iterations, seed, T, dwell)
+    np.testing.assert_array_equal(np.array(reference), online)
+    assert not np.array_equal(reference[0], reference[-1])  # it did learn something
