@@ -973,7 +973,12 @@ class EpisodePlayer:
                 self.current = self._pick if self._pick is not None else int(sample_index(cdf, u))
             else:
                 q = self.plan.probabilities * avail
-                cdf = cumulative(q / q.sum())
+                total = q.sum()
+                if not total > 0:  # the plan gives no weight to any available one (a bandit's arm)
+                    self.current = -1
+                    self.selections[t] = -1
+                    return -1
+                cdf = cumulative(q / total)
                 self.current = int(sample_index(cdf, u))
             self.sampled[t] = True
             self._drawn = cdf
