@@ -67,6 +67,17 @@ MIXER_PARAMETERS = (
     _p('alpha', 0.0, "GradEst perturbation radius; 0 = the paper's 1/sqrt(#runs)"),
     _p('rescale', 0.0, 'g <- rescale * g/|g| when > 0 (cartpole appendix: 10); 0 = off'),
     _p('episodes', _LEARNER.episodes, 'episodes per update (score estimator), >= 1', range=(1, 1 << 31)),
+    _p('step_size', _LEARNER.step_size, 'natural: step in standard errors of the natural direction (> 0)',
+       range=_POSITIVE),
+    _p('natural_episodes', _LEARNER.natural_episodes, 'natural: episodes per update (>= 1)', range=(1, 1 << 31)),
+    _p('window', _LEARNER.window, 'natural: earlier episodes the baseline is fitted on (0: no baseline)',
+       range=(0, 1 << 31)),
+    _p('max_kl', _LEARNER.max_kl, 'natural: KL(pi_old || pi_new) per update at most this; 0 = no trust region',
+       range=_POSITIVE),
+    _p('momentum', _LEARNER.momentum, 'natural: averaging of the direction that gates the step, in [0, 1)',
+       range=(0.0, 1.0)),
+    _p('reuse', _LEARNER.reuse, 'natural: importance-weighted reuse of the kept episodes'),
+    _p('exploration', 0.0, "exp3: uniform exploration gamma; ucb1: bonus width c; 0 = the method's default"),
     _p('gamma', _LEARNER.gamma, 'discount factor in (0, 1)', range=(0.0, 1.0)),
     _p('episode_length', 30, 'ticks per episode (lt), >= 1', range=(1, 1 << 31)),
     _p('dwell_ticks', 1, 'resample the controller only every k ticks (>= 1); applies from the next tick', True,
@@ -234,7 +245,17 @@ def learner_settings(params: dict, n_controllers: int | None = None) -> LearnerS
     seed = _integer(p, 'seed', zero_ok=True, what='a non-negative integer')
     alpha = _number(p, 'alpha', zero_ok=True)
     rescale = _number(p, 'rescale', zero_ok=True)
+    momentum = _number(p, 'momentum', zero_ok=True)
+    if momentum >= 1.0:
+        raise ValueError(f"parameter 'momentum' must lie in [0, 1), got {momentum}")
+    if not isinstance(p['reuse'], bool):
+        raise ValueError(f"parameter 'reuse' must be true or false, got {p['reuse']!r}")
+    max_kl = _number(p, 'max_kl', zero_ok=True)
+    exploration = _number(p, 'exploration', zero_ok=True)
     return LearnerSettings(
+        step_size=_number(p, 'step_size', positive=True), natural_episodes=_integer(p, 'natural_episodes'),
+        window=_integer(p, 'window', zero_ok=True), max_kl=max_kl or None, momentum=momentum,
+        reuse=p['reuse'], exploration=exploration or None,
         estimator=str(p['estimator']), learning_rate=_number(p, 'learning_rate', positive=True),
         gamma=gamma, seed=seed, runs=_integer(p, 'runs'), rollouts=_integer(p, 'rollouts'),
         alpha=alpha or None, rescale=rescale or None, episodes=_integer(p, 'episodes'),
