@@ -19,10 +19,7 @@ topic and the output are matched, on two polls 0.2 s apart.
 """
 from __future__ import annotations
 
-import array
-import copy
 import json
-import math
 import os
 import sys
 import time
@@ -30,9 +27,8 @@ from functools import partial
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import InvalidParameterTypeException, ParameterException, ParameterUninitializedException
+from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message
@@ -42,9 +38,10 @@ from std_msgs.msg import Bool, Float64MultiArray, MultiArrayDimension
 from std_srvs.srv import SetBool, Trigger
 
 from .cdr import NUMBER_READERS, STAMP, JointStatePacker, parse_joint_state, stamp_reader
-from .config import DYNAMIC_PARAMETERS, INPUT_DEFAULTS, MIXER_PARAMETERS, MixerConfig
+from .config import MixerConfig
 from .files import atomic_write_json
 from .mixer import WATCHDOG_S, Mixer, Phase, command_values
+from .mixer_parameters import MixerParameters
 from .ros_types import message_class, type_name
 from .ros_util import (LATCHED_QOS, STREAM_QOS, check_known_parameters, check_params_files, cli_parameter_overrides,
                        fail, set_stamp, spin, stamp_ns)
@@ -53,7 +50,7 @@ _GRAPH_POLL_S = 0.2     # the graph is ready when two polls this far apart find 
 _WAITING_LOG_S = 5.0
 
 
-class MixerNode(Node):
+class MixerNode(MixerParameters, Node):
     """Parameters, topics and services of the mixer; the logic is :attr:`mixer`."""
 
     def __init__(self, argv=None, **kwargs):
@@ -131,77 +128,6 @@ class MixerNode(Node):
             f'estimator (episode_length={cfg.episode_length}, gamma={cfg.learner.gamma}, seed={cfg.learner.seed}, '
             f'iterations={cfg.iterations or "unbounded"})')
 
-    # -- parameters ------------------------------------------------------------------------------
-    _ARRAY_TYPES = {'controllers': (Parameter.Type.STRING_ARRAY, 'a list of controller names (strings)'),
-                    'theta': (Parameter.Type.DOUBLE_ARRAY, 'a list of numbers')}
-
-    def _declare_parameters(self) -> dict:
-        values = {}
-        self._specs = {spec.name: spec for spec in MIXER_PARAMETERS}
-        for spec in MIXER_PARAMETERS:
-            descriptor = ParameterDescriptor(description=spec.description)
-            if spec.name in self._ARRAY_TYPES:  # no default value: declared by type
-                kind, what = self._ARRAY_TYPES[spec.name]
-                try:
-                    self.declare_parameter(spec.name, kind, descriptor)
-                    values[spec.name] = list(self.get_parameter(spec.name).value or [])
-                except ParameterUninitializedException:
-                    values[spec.name] = [] if spec.name == 'controllers' else None
-                except InvalidParameterTypeException as exc:
-                    raise ValueError(f'parameter {spec.name!r} must be {what}: {exc}') from None
-                continue
-            values[spec.name] = self._declare(spec.name, spec.default, descriptor)
-        for n in dict.fromkeys(values['controllers']):  # MixerConfig names a duplicate or empty entry
-            if n:
-                values[f'inputs.{n}.topic'] = self._declare(
-                    f'inputs.{n}.topic', f'{n}/command', ParameterDescriptor(description=f"topic of {n}'s commands"))
-                values[f'inputs.{n}.timeout'] = self._declare(
-                    f'inputs.{n}.timeout', INPUT_DEFAULTS['timeout'],
-                    ParameterDescriptor(description=f's within which {n} must answer a tick, else it is masked '
-                                                    '(> 0); applies at once'))
-        return values
-
-    def _describe_parameters(self) -> None:
-        """Ranges and read-only flags on the declared parameters (after the start-up check, so
-        that a bad value is reported by MixerConfig's message, not by rclpy's range check)."""
-        for name, value in self._values.items():
-            if value is None:  # declared by type and unset (theta): _on_set_parameters refuses it
-                continue
-            spec = self._specs.get(name)
-            descriptor = copy.deepcopy(self.describe_parameter(name))  # rclpy hands out its own copy
-            dynamic = self._dynamic(name)
-            descriptor.read_only = not dynamic
-            bounds = spec.range if spec is not None else (0.0, math.inf) if name.endswith('.timeout') else None
-            if bounds is not None and isinstance(bounds[0], float):
-                descriptor.floating_point_range = [FloatingPointRange(from_value=bounds[0], to_value=bounds[1])]
-            elif bounds is not None:
-                descriptor.integer_range = [IntegerRange(from_value=bounds[0], to_value=bounds[1], step=1)]
-            self.set_descriptor(name, descriptor)
-
-    @staticmethod
-    def _dynamic(name: str) -> bool:
-        return name in DYNAMIC_PARAMETERS or (name.startswith('inputs.') and name.endswith('.timeout'))
-
-    def _on_set_parameters(self, params) -> SetParametersResult:
-        """``ros2 param set``: a dynamic parameter is checked as at start-up (MixerConfig) and
-        applied (Mixer.reconfigure); rclpy refuses the read-only ones before this is called."""
-        changed = {p.name: (list(p.value) if isinstance(p.value, (tuple, array.array)) else p.value) for p in params}
-        fixed = [name for name in changed if not self._dynamic(name)]
-        if fixed:
-            return SetParametersResult(successful=False, reason=f'read-only while the node runs: {fixed}')
-        merged = {**self._values, **changed}
-        try:
-            cfg = MixerConfig.from_params(merged)
-        except ValueError as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
-        if cfg.learner.learning_rate != self.cfg.learner.learning_rate and \
-                not hasattr(self.mixer.learner, 'learning_rate'):
-            return SetParametersResult(successful=False, reason='this learner has no learning_rate')
-        self._values, self.cfg = merged, cfg
-        self.mixer.reconfigure(cfg)
-        self.get_logger().info('applied ' + ', '.join(f'{k}={v!r}' for k, v in changed.items()))
-        return SetParametersResult(successful=True)
-
     def _on_set_learning(self, request, response):
         if self.mixer.done:
             response.success, response.message = False, f'the run is over ({self.mixer.phase.value})'
@@ -213,20 +139,6 @@ class MixerNode(Node):
         self.cfg = MixerConfig.from_params(self._values)
         self.set_parameters([Parameter('learning', value=bool(request.data))])
         return response
-
-    def _declare(self, key, default, descriptor):
-        """Declare one parameter. A double also takes an integer (``timeout: 1``), as the sim
-        nodes do; anything else of the wrong type is refused naming the parameter."""
-        if isinstance(default, float):
-            descriptor.dynamic_typing = True
-            value = self.declare_parameter(key, default, descriptor).value
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f'parameter {key!r} must be a number, got {value!r}')
-            return float(value)
-        try:
-            return self.declare_parameter(key, default, descriptor).value
-        except InvalidParameterTypeException as exc:
-            raise ValueError(f'parameter {key!r} has the wrong type: {exc}') from None
 
     # -- inputs: messages -> events --------------------------------------------------------------
     def _on_command(self, i, buf):
