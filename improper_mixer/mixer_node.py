@@ -48,6 +48,9 @@ from .ros_util import (LATCHED_QOS, STREAM_QOS, check_known_parameters, check_pa
 
 _GRAPH_POLL_S = 0.2     # the graph is ready when two polls this far apart find it ready
 _WAITING_LOG_S = 5.0
+# A fresh participant discovers only live ones (a killed process announces nothing), so another
+# writer on the output seen this soon after the start is a second live mixer, and this is the new one.
+_NEWCOMER_S = 8.0
 
 
 class MixerNode(MixerParameters, Node):
@@ -118,8 +121,9 @@ class MixerNode(MixerParameters, Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._graph_polls = self._ready_polls = 0
+        self._t_start = time.monotonic()
         self.create_timer(WATCHDOG_S, self._watchdog, clock=steady)
-        self.create_timer(1.0, self.publish_diagnostics, clock=steady)
+        self.create_timer(1.0, self._diagnostics_timer, clock=steady)
         if not cfg.lockstep:
             self.create_timer(1.0 / cfg.rate, mixer.on_realtime_tick)
         self.publish_probabilities(mixer.learner.probabilities)
@@ -199,6 +203,10 @@ class MixerNode(MixerParameters, Node):
                     return False
             if not infos and required:
                 missing.append(f'a publisher on {topic}')
+        conflict = self._loop_conflict()
+        if conflict:
+            self.mixer.fail(conflict, code=2)
+            return False
         if self.reset_client is not None and not self.reset_client.service_is_ready():
             missing.append(f'the service {self.resolve_service_name(self.reset_client.srv_name)}')
         if self.cfg.lockstep:
@@ -211,6 +219,20 @@ class MixerNode(MixerParameters, Node):
             missing.append(f'{self.cfg.wait_for_observers} subscriber(s) on {self.pub_selected.topic_name}')
         self._missing = missing
         return not missing
+
+    def _loop_conflict(self) -> str:
+        """'' when one node publishes the state and no other node than this one the output;
+        otherwise what is wrong (a second plant or mixer, or a second graph in this domain and
+        namespace: the run would learn from both)."""
+        # counted by writer, not by name: a second mixer started by hand has this one's name
+        for topic, what, ours in ((self.sub_state.topic_name, 'plants', 0),
+                                  (self.pub_cmd.topic_name, 'writers (a second mixer?)', 1)):
+            infos = self.get_publishers_info_by_topic(topic)
+            if len(infos) - ours > (1 if ours == 0 else 0):
+                nodes = sorted(f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos)
+                return (f'{len(infos)} {what} publish on {topic}: {nodes}; a mixer learns from one plant: '
+                        'start each graph in its own ROS_DOMAIN_ID or namespace')
+        return ''
 
     # -- effects ---------------------------------------------------------------------------------
     def forward(self, payload):
@@ -246,6 +268,18 @@ class MixerNode(MixerParameters, Node):
                          position=[float(iteration), float(episodes), float(mean_return), float(ticks)])
         msg.header.stamp = self.get_clock().now().to_msg()
         self.pub_progress.publish(msg)
+
+    def _diagnostics_timer(self):
+        if not self.mixer.done and self.mixer.phase is not Phase.WAITING:
+            conflict = self._loop_conflict()
+            # states from two plants: stop learning. Another writer on the output seen in our first
+            # seconds: we are the newcomer (discovery can lag the start), so we refuse; seen later,
+            # the newcomer refuses and this one reports it.
+            if ' plants publish ' in conflict or (conflict and time.monotonic() - self._t_start < _NEWCOMER_S):
+                self.mixer.fail(conflict, code=2)
+            elif conflict:
+                self.log('error', conflict, 10.0, 'conflict')
+        self.publish_diagnostics()
 
     def publish_diagnostics(self):
         arr = DiagnosticArray()

@@ -24,7 +24,8 @@ def test_outside_reset_and_reset_storm_do_not_end_the_run(ros_domain, tmp_path):
     rogue = probe.node.create_client(Trigger, 'plant/reset')
     try:
         g.start_all(skip=('mixer',))
-        mixer = g.start_observed(probe, estimator='score', episodes=2, learning_rate=0.01, iterations=12,
+        # unbounded: the test decides when it has seen enough, then SIGINT stops the mixer cleanly
+        mixer = g.start_observed(probe, estimator='score', episodes=2, learning_rate=0.01, iterations=0,
                                  plant_timeout=10.0, result_path=str(tmp_path / 'mixer_result.json'))
         probe.wait_for(lambda: len(probe.selected) > 40, 60, 'the mixer to start learning', g)
         assert rogue.wait_for_service(20)
@@ -39,13 +40,16 @@ def test_outside_reset_and_reset_storm_do_not_end_the_run(ros_domain, tmp_path):
             assert mixer.alive(), g.logs()
             rogue.call_async(Trigger.Request())
             time.sleep(0.05)
-        rc = mixer.wait(120)   # the storm is over: it resumes and finishes
+        it = probe.iteration()
+        probe.wait_for(lambda: probe.iteration() >= it + 3, 60, 'learning to go on after the storm', g)
+        mixer.signal(2)   # SIGINT
+        rc = mixer.wait(60)
     finally:
         g.stop()
         probe.close()
     assert rc == 0, g.logs()
     result = read_json(tmp_path / 'mixer_result.json')
-    assert result['iterations'] == 12 and result['outside_moves'] >= 3
+    assert result['iterations'] >= it + 3 and result['outside_moves'] >= 3
     assert 'reset storm' in mixer.log()
 
 
@@ -91,3 +95,36 @@ def test_second_publisher_on_a_controller_topic_is_never_forwarded(ros_domain, t
     assert not rogue_forwarded, rogue_forwarded[:5]
     result = read_json(tmp_path / 'mixer_result.json')
     assert result['intruded_commands'][0] > 100
+
+
+def test_a_second_plant_stops_the_run_and_a_second_mixer_refuses(ros_domain, tmp_path):
+    """A second publisher of plant/state (another plant in this domain and namespace) ends the run
+    with exit code 2 naming both; a second mixer started by hand in the same namespace refuses."""
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    from improper_mixer.mixer_node import _NEWCOMER_S
+    from improper_mixer.ros_util import STREAM_QOS
+    g = Graph(tmp_path, ros_domain, 'queues-equal')
+    names = g.sc.controller_names
+    probe = Probe(ros_domain, g.ns, names, record=False)
+    try:
+        g.start_all(skip=('mixer',))
+        t_first = time.monotonic()
+        mixer = g.start_observed(probe, estimator='score', episodes=2, learning_rate=0.01, iterations=0)
+        probe.wait_for(lambda: probe.iteration() >= 1, 60, 'an update', g)
+        # the first mixer is past its newcomer window (mixer_node._NEWCOMER_S), so the second is the new one
+        time.sleep(max(0.0, _NEWCOMER_S + 1.0 - (time.monotonic() - t_first)))
+        second = g.start('mixer', iterations=0)   # by hand, same name and namespace: it refuses
+        rc2 = second.wait(60)
+        assert mixer.alive()   # the first one goes on
+        rogue = Node('plant_b', namespace=g.ns, context=probe.ctx)
+        rogue.keep = rogue.create_publisher(JointState, 'plant/state', STREAM_QOS)
+        probe.add_node(rogue)
+        rc = mixer.wait(30)
+    finally:
+        g.stop()
+        probe.close()
+    assert rc == 2, mixer.log()
+    assert '2 plants publish on /queues_equal/plant/state' in mixer.log()
+    assert rc2 == 2 and 'publish on /queues_equal/plant' in second.log(), second.log()
