@@ -2,12 +2,32 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 
 import yaml
 
-__all__ = ['atomic_write_json', 'load_yaml_strict']
+__all__ = ['atomic_write_json', 'strict_json', 'load_yaml_strict']
+
+
+def _finite_or_none(x):
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite_or_none(v) for v in x]
+    return x
+
+
+def strict_json(data) -> str:
+    """JSON that every parser reads: a non-finite float (which ``json.dumps`` writes as the invalid
+    ``NaN`` / ``Infinity``) is written as ``null``."""
+    try:
+        return json.dumps(data, allow_nan=False)
+    except ValueError:
+        return json.dumps(_finite_or_none(data), allow_nan=False)
 
 
 def atomic_write_json(path: str, data) -> None:
@@ -17,7 +37,7 @@ def atomic_write_json(path: str, data) -> None:
     fd, tmp = tempfile.mkstemp(dir=directory, prefix='.tmp-', suffix='.json')
     try:
         with os.fdopen(fd, 'w') as f:
-            json.dump(data, f)
+            f.write(strict_json(data))
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

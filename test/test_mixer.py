@@ -617,3 +617,13 @@ def test_non_finite_reward_drops_the_episode_and_a_refused_update_ends_the_run()
     w2.wait(1.0)
     assert w2.mixer.phase is Phase.FAILED and w2.mixer.exit_code == 3 and w2.ended is False
     assert 'refused the update (non-finite gradient); theta kept' in w2.logs[-1][1]
+
+
+def test_result_files_are_strict_json(tmp_path):
+    import json as _json
+
+    from improper_mixer.files import atomic_write_json
+    atomic_write_json(str(tmp_path / 'r.json'), {'p': [0.5, math.nan], 'v': -math.inf, 'ok': 1.0})
+    text = (tmp_path / 'r.json').read_text()
+    assert 'NaN' not in text and 'Infinity' not in text
+    assert _json.loads(text, parse_constant=lambda c: pytest.fail(c)) == {'p': [0.5, None], 'v': None, 'ok': 1.0}
