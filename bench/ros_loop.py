@@ -27,15 +27,10 @@ Python messages (rclpy deserialises every one), ours read and write the bytes
 (improper_mixer/cdr.py), so graph / that figure can exceed 1: it is the cost of our nodes' Python
 against that of message objects.
 
-Measured here (3000 ticks, medians of 3, queues-equal): processes 938 vs 1400 ticks/s (0.69x),
-one process 4092 vs 5921 (0.71x); other runs gave 0.63-0.65x and 0.59-0.62x, and the graph in one
-process ran at 1.2x the bare loop carrying the whole protocol. Before the mixer read and forwarded
-the bytes (it deserialised state, reward and both commands and serialised two messages per tick)
-the same runs gave 0.45-0.51x and 0.42-0.44x.
+The figures measured on this project's machines are in the README (Benchmarks).
 
-Executors (``--executor``, default: the nodes' default, the EventsExecutor): measured here, the
-rclpy SingleThreadedExecutor made the scenario graph about 2x slower with separate processes and
-about 7x slower in one process, so every node of the project uses
+Executors (``--executor``, default: the nodes' default, the EventsExecutor): the rclpy
+SingleThreadedExecutor is several times slower here (README), so every node of the project uses
 ``rclpy.experimental.EventsExecutor`` (driven by ``spin_once``: its ``spin()`` busy-waits in
 rclpy 7.1.6).
 """

@@ -123,9 +123,9 @@ def set_stamp(stamp, ns: int) -> None:
 
 
 # How long a process that failed to configure may take to let go of DDS before it is ended anyway,
-# printing every thread's stack. CI once saw a mixer print its error line and still be alive 60 s
-# later: Fast DDS teardown in the interpreter's exit, in whatever order the garbage arrives, is known
-# to deadlock now and then (eProsima/Fast-DDS#235, #6193).
+# printing every thread's stack: Fast DDS teardown in the interpreter's exit, in whatever order the
+# garbage arrives, is known to deadlock now and then (eProsima/Fast-DDS#235, #6193), and a process
+# that cannot run must still exit.
 FAIL_EXIT_DEADLINE_S = 15.0
 
 
