@@ -20,6 +20,7 @@ topic and the output are matched, on two polls 0.2 s apart.
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
@@ -154,7 +155,8 @@ class MixerNode(MixerParameters, Node):
     def _on_reward(self, buf):
         stamp, position, _, _ = parse_joint_state(buf)
         sec, nanosec = STAMP.unpack(stamp)
-        self.mixer.on_reward(sec * 1_000_000_000 + nanosec, float(position[0]),
+        # an empty position is a malformed reward: the mixer drops the episode as for a NaN
+        self.mixer.on_reward(sec * 1_000_000_000 + nanosec, float(position[0]) if position else math.nan,
                              len(position) > 1 and position[1] > 0.5)
 
     def _deserialized_numbers(self, buf):
