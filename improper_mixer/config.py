@@ -57,6 +57,8 @@ MIXER_PARAMETERS = (
        f'one of {", ".join(REWARD_TYPES)}; JointState: position [reward, terminated], stamped with the '
        "tick's state; Float64/Float32: unstamped, in lockstep the reward after a forwarded command is its tick's"),
     _p('terminated_topic', '', "std_msgs/Bool: true ends the episode at the tick in progress; '' = none"),
+    _p('admissible_topic', 'plant/admissible', "std_msgs/String (latched JSON) of the plant's admissible commands: "
+       "commands outside them are rejected like NaN; '' = none"),
     _p('reset_service', 'plant/reset', "std_srvs/Trigger reset of the plant; '' = none (episodes are windows)"),
     _p('mode', 'lockstep', f'one of {", ".join(MODES)}'),
     _p('rate', 50.0, 'realtime mode: mixer ticks per second (> 0)', range=_POSITIVE),
@@ -140,6 +142,7 @@ class MixerConfig:
     reward_topic: str = MIXER_DEFAULTS['reward_topic']
     reward_type: str = MIXER_DEFAULTS['reward_type']
     terminated_topic: str | None = None
+    admissible_topic: str | None = MIXER_DEFAULTS['admissible_topic']
     reset_service: str | None = MIXER_DEFAULTS['reset_service']
     mode: str = MIXER_DEFAULTS['mode']
     rate: float = MIXER_DEFAULTS['rate']
@@ -207,7 +210,8 @@ class MixerConfig:
             command_type=str(p['command_type']), output_topic=str(p['output_topic']),
             state_topic=str(p['state_topic']), state_type=str(p['state_type']),
             reward_topic=str(p['reward_topic']), reward_type=p['reward_type'],
-            terminated_topic=str(p['terminated_topic']) or None, reset_service=str(p['reset_service']) or None,
+            terminated_topic=str(p['terminated_topic']) or None,
+            admissible_topic=str(p['admissible_topic']) or None, reset_service=str(p['reset_service']) or None,
             mode=mode, rate=_number(p, 'rate', positive=True),
             episode_length=_integer(p, 'episode_length'), dwell_ticks=_integer(p, 'dwell_ticks'),
             iterations=iterations or None,

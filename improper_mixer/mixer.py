@@ -294,10 +294,12 @@ class Mixer:
         else:
             self._begin_tick(stamp)
 
-    def on_command(self, i: int, stamp: int, numbers, payload, publishers: int = 1) -> None:
+    def on_command(self, i: int, stamp: int, numbers, payload, publishers: int = 1, inadmissible: str = '') -> None:
         """Input ``i`` sent a command for the state stamped ``stamp``: ``numbers`` are its floats
         (validated here), ``payload`` what to forward (its bytes), ``publishers`` how many
-        publishers its topic had matched when it came (more than one: an intrusion)."""
+        publishers its topic had matched when it came (more than one: an intrusion),
+        ``inadmissible`` why the plant would refuse it ('' if it would not: see the node's check
+        against the plant's ``plant/admissible``)."""
         if self.done:
             return
         inp = self.inputs[i]
@@ -316,6 +318,8 @@ class Mixer:
             inp.intruded += 1
         else:
             ok, reason = numbers_are_valid(numbers, self.limit)
+            if ok and inadmissible:
+                ok, reason = False, f'inadmissible for the plant: {inadmissible}'
         if reason is None:
             inp.latest = (stamp, None)
         elif not ok:

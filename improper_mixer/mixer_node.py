@@ -35,10 +35,10 @@ from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Bool, Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Bool, Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import SetBool, Trigger
 
-from .cdr import NUMBER_READERS, STAMP, JointStatePacker, parse_joint_state, stamp_reader
+from .cdr import NUMBER_READERS, STAMP, JointStatePacker, parse_joint_state, parse_wrench_force_x, stamp_reader
 from .config import MixerConfig
 from .files import atomic_write_json
 from .mixer import WATCHDOG_S, Mixer, Phase, command_values
@@ -47,6 +47,9 @@ from .ros_types import message_class, type_name
 from .ros_util import (LATCHED_QOS, STREAM_QOS, check_known_parameters, check_params_files, cli_parameter_overrides,
                        fail, set_stamp, spin, stamp_ns)
 
+# The action row a command carries, by plant/admissible's ``encoding``, read from the bytes.
+ACTION_ROWS = {'position': lambda buf: parse_joint_state(buf)[1],
+               'wrench.force.x': lambda buf: [parse_wrench_force_x(buf)[1]]}
 _GRAPH_POLL_S = 0.2     # the graph is ready when two polls this far apart find it ready
 _WAITING_LOG_S = 5.0
 # A fresh participant discovers only live ones (a killed process announces nothing), so another
@@ -115,6 +118,9 @@ class MixerNode(MixerParameters, Node):
             for i, inp in enumerate(cfg.inputs)]
         if cfg.lock_topic:
             self.create_subscription(Bool, cfg.lock_topic, lambda msg: mixer.on_lock(msg.data), 10)
+        self._admissible = None
+        if cfg.admissible_topic:
+            self.create_subscription(String, cfg.admissible_topic, self._on_admissible, LATCHED_QOS)
         self.reset_client = self.create_client(Trigger, cfg.reset_service) if cfg.reset_service else None
 
         self.create_service(SetBool, '~/set_learning', self._on_set_learning)
@@ -148,9 +154,30 @@ class MixerNode(MixerParameters, Node):
     # -- inputs: messages -> events --------------------------------------------------------------
     def _on_command(self, i, buf):
         stamp, numbers = self._command_numbers(buf)
+        problem = ''
+        if self._admissible is not None:
+            row = self._action_row(buf)
+            problem = self._command_problem(self._admissible, row) if row is not None else ''
         # matched publishers now: rclpy's message info names no publisher, so a second one on the
         # topic makes every message of it suspect (exclusive_inputs)
-        self.mixer.on_command(i, stamp, numbers, buf, self._input_subs[i].get_publisher_count())
+        self.mixer.on_command(i, stamp, numbers, buf, self._input_subs[i].get_publisher_count(), problem)
+
+    def _on_admissible(self, msg):
+        """The plant's admissible commands (latched JSON, see improper_mixer.plants.admissible_commands)."""
+        from .plants import command_problem
+        try:
+            desc = json.loads(msg.data)
+            if desc.get('command_type', self.cfg.command_type) != self.cfg.command_type:
+                raise ValueError(f"it is for {desc.get('command_type')}, the mixer forwards {self.cfg.command_type}")
+            encoding = desc.get('encoding')
+            if encoding not in ACTION_ROWS:
+                raise ValueError(f'no reader for the encoding {encoding!r}')
+            command_problem(desc, desc['neutral'])  # a description that cannot check a row is refused here
+        except (ValueError, KeyError, TypeError) as exc:
+            self.get_logger().warning(f'ignoring the plant\'s admissible commands on {self.cfg.admissible_topic}: {exc}')
+            return
+        self._admissible, self._action_row, self._command_problem = desc, ACTION_ROWS[encoding], command_problem
+        self.get_logger().info(f'checking commands against the plant\'s admissible commands ({msg.data})')
 
     def _on_reward(self, buf):
         stamp, position, _, _ = parse_joint_state(buf)
