@@ -40,7 +40,8 @@ import numpy as np
 
 __all__ = ['ENTRY_POINT_GROUP', 'PLANTS_ENV', 'GENERIC_SIM_EXECUTABLE', 'GENERIC_CONTROLLER_EXECUTABLE',
            'SIM_NODE_CLASS', 'CONTROLLER_NODE_CLASS', 'PlantSpec', 'ControllerKind', 'register', 'load_module',
-           'plant_spec', 'controller_kind', 'registered_plants', 'registered_controller_kinds', 'import_object']
+           'plant_spec', 'controller_kind', 'registered_plants', 'registered_controller_kinds', 'import_object',
+           'NodeParameter', 'PARAMETER_TYPES', 'admissible_commands', 'command_problem']
 
 #: Entry-point group whose entries name plant modules (each exporting ``PLANT`` or ``PLANTS``).
 ENTRY_POINT_GROUP = 'improper_mixer.plants'
@@ -53,6 +54,30 @@ GENERIC_CONTROLLER_EXECUTABLE = 'controller'
 #: The rclpy node classes those executables run (for ``--layout single``), as ``module:Class``.
 SIM_NODE_CLASS = 'sim_nodes.sim_node:SimNode'
 CONTROLLER_NODE_CLASS = 'sim_nodes.controller_nodes:ControllerNode'
+
+
+#: The parameter types a :class:`NodeParameter` may name (ROS parameter types).
+PARAMETER_TYPES = ('bool', 'integer', 'double', 'string', 'integer_array', 'double_array', 'string_array')
+
+
+@dataclass(frozen=True)
+class NodeParameter:
+    """What ``ros2 param describe`` says about one parameter of a plant or controller node.
+
+    A spec's ``defaults`` name the parameters its node declares (and the default of each); its
+    ``parameters`` map a name to this, for the description, the inclusive ``range`` of a number
+    and the ``type`` where the default cannot say it (a default of None: unset unless given; an
+    empty list). A name a node's own section sets that is not among ``defaults`` is refused as a
+    typo (``bufer``), with the closest declared name.
+    """
+
+    description: str
+    type: str | None = None
+    range: tuple | None = None
+
+    def __post_init__(self):
+        if self.type is not None and self.type not in PARAMETER_TYPES:
+            raise ValueError(f'NodeParameter type must be one of {", ".join(PARAMETER_TYPES)}, got {self.type!r}')
 
 
 def _no_figures(experiment, probabilities, seed, **options) -> dict:
@@ -88,7 +113,11 @@ class ControllerKind:
         Whether the node re-sizes to the first state it receives (a queue controller serves
         whatever number of queues the plant publishes).
     defaults : dict
-        Defaults of the node's own parameters (``kind`` and ``state_topic`` are added).
+        The node's own parameters and their defaults (``kind``, ``state_topic``, ``command_topic``
+        and ``plant_module`` are added); None: unset unless given (the type in ``parameters``).
+        The node declares exactly these and refuses other names in its own section.
+    parameters : dict of NodeParameter
+        Description, type and range of each parameter of ``defaults`` (``ros2 param describe``).
     examples : callable ``() -> list``
         Controllers of every class ``build`` can return, for the same-float contract test
         (test/test_controller_contract.py).
@@ -108,6 +137,7 @@ class ControllerKind:
     defaults: Mapping = field(default_factory=dict)
     examples: Callable = list
     node_class: str | None = CONTROLLER_NODE_CLASS
+    parameters: Mapping = field(default_factory=dict)
 
     def node_defaults(self) -> dict:
         """Every parameter default of a controller node of this kind."""
@@ -139,8 +169,12 @@ class PlantSpec:
     controllers : tuple of ControllerKind
         The controller kinds that drive this plant.
     defaults : dict
-        Defaults of the plant node's own parameters (the model's), beyond the simulator's generic
-        ones (seed, episode_length, mode, rate, dt, stale_ticks).
+        The plant node's own parameters (the model's) and their defaults, beyond the simulator's
+        generic ones (seed, episode_length, mode, rate, dt, stale_ticks); None: unset unless
+        given (the type in ``parameters``). The simulator declares exactly these and refuses
+        other names in its own section.
+    parameters : dict of NodeParameter
+        Description, type and range of each parameter of ``defaults`` (``ros2 param describe``).
     figures : callable ``(experiment, probabilities, seed, **options) -> dict``
         The experiment's own figures of a mixture beyond the generic values (the cartpole's falls
         table, the path graph's delays); ``experiment`` is an
@@ -176,6 +210,7 @@ class PlantSpec:
     default_controllers: Callable | None = None
     node_class: str | None = SIM_NODE_CLASS
     module: str = ''
+    parameters: Mapping = field(default_factory=dict)
 
     def controller(self, kind: str) -> ControllerKind:
         """The controller kind ``kind`` of this plant; ValueError naming the plant's kinds."""
@@ -345,3 +380,56 @@ def import_object(path: str):
         return getattr(importlib.import_module(module), attr)
     except (ImportError, AttributeError) as exc:
         raise ValueError(f'cannot load {path!r}: {exc}') from None
+
+
+# -- admissible commands ---------------------------------------------------------------------------
+def admissible_commands(plant) -> dict:
+    """The commands a plant model accepts, as a JSON-serialisable description.
+
+    A model may define ``admissible_commands()`` returning any of the keys below; the rest are
+    filled in here, so every plant has ``action_dim`` and ``neutral``:
+
+    ``action_dim`` (int), ``neutral`` (the neutral action row), ``lower`` / ``upper`` (per entry,
+    None for unbounded, or None as a whole), ``values`` (every entry must be one of these
+    numbers, or None), ``at_most_one`` (groups of entry indices of which at most one entry may
+    be non-zero: one server, interfering links). Every entry must also be finite.
+    :func:`command_problem` checks a row against it; the simulator node publishes it on
+    ``plant/admissible`` (sim_nodes/sim_node.py).
+    """
+    own = getattr(plant, 'admissible_commands', None)
+    desc = dict(own()) if callable(own) else {}
+    n = int(plant.action_dim)
+    out = {'action_dim': n,
+           'neutral': [float(x) for x in np.asarray(plant.neutral_action, dtype=np.float64).ravel()],
+           'lower': None, 'upper': None, 'values': None, 'at_most_one': []}
+    out.update(desc)
+    for key in ('lower', 'upper'):
+        if out[key] is not None and len(out[key]) != n:
+            raise ValueError(f'admissible_commands: {key} needs {n} entries, got {out[key]!r}')
+    return out
+
+
+def command_problem(description: dict, row) -> str:
+    """Why the action ``row`` is not admissible under ``description`` (:func:`admissible_commands`),
+    or '' if it is: the wrong size, a non-finite entry, an entry outside its bounds or its
+    values, or two non-zero entries of an ``at_most_one`` group."""
+    import math
+    n = int(description['action_dim'])
+    if len(row) != n:
+        return f'{len(row)} entries, the plant takes {n}'
+    lower, upper, values = description.get('lower'), description.get('upper'), description.get('values')
+    for i, v in enumerate(row):
+        v = float(v)
+        if not math.isfinite(v):
+            return f'entry {i} is {v}'
+        if lower is not None and lower[i] is not None and v < lower[i]:
+            return f'entry {i} = {v} is below {lower[i]}'
+        if upper is not None and upper[i] is not None and v > upper[i]:
+            return f'entry {i} = {v} is above {upper[i]}'
+        if values is not None and v not in values:
+            return f'entry {i} = {v} is not one of {values}'
+    for group in description.get('at_most_one') or ():
+        busy = [i for i in group if float(row[i]) != 0.0]
+        if len(busy) > 1:
+            return f'entries {busy} are non-zero together (at most one of {list(group)} may be)'
+    return ''

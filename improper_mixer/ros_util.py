@@ -15,7 +15,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from .files import load_yaml_strict
 
 __all__ = ['check_params_files', 'params_files', 'cli_parameter_overrides', 'node_specific_keys',
-           'check_known_parameters', 'make_executor', 'spin', 'spin_nodes', 'stamp_ns', 'set_stamp', 'fail', 'STREAM_QOS', 'LATCHED_QOS',
+           'check_known_parameters', 'node_name_from_args', 'shared_section_keys', 'check_node_parameters',
+           'section_node_names', 'make_executor', 'spin', 'spin_nodes', 'stamp_ns', 'set_stamp', 'fail', 'STREAM_QOS', 'LATCHED_QOS',
            'CLOCK_QOS', 'DEFAULT_EXECUTOR']
 
 # Lockstep traffic: reliable, and a publisher history deep enough to resend what a starved
@@ -254,3 +255,64 @@ def check_known_parameters(node, argv) -> None:
             close = difflib.get_close_matches(key, declared, n=1)
             hint = f'; did you mean {close[0]!r}?' if close else ''
             raise ValueError(f'unknown parameter {key!r} for node {node.get_name()} (from {where}){hint}')
+
+
+# -- added for the simulator and controller nodes (sim_nodes) -------------------------------------
+def node_name_from_args(argv, default: str) -> str:
+    """The node name after ``argv``'s remaps (``-r __node:=sim``, ``-r __name:=sim``, or
+    ``<default>:__node:=sim``), else ``default``: the name rcl gives the node, known before it exists."""
+    name = default
+    for flag, item in _ros_args_items(argv):
+        if flag not in ('-r', '--remap') or ':=' not in item:
+            continue
+        key, value = item.rsplit(':=', 1)
+        target, _, key = key.rpartition(':')
+        if key in ('__node', '__name') and target in ('', default):
+            name = value
+    return name
+
+
+def _sections(argv):
+    """(path, section name, flattened ros__parameters) of every section of argv's parameters files."""
+    for path in params_files(argv):
+        try:
+            with open(path) as f:
+                doc = load_yaml_strict(f.read()) or {}
+        except (OSError, yaml.YAMLError):
+            continue  # check_params_files reports it
+        for section, body in (doc.items() if isinstance(doc, dict) else ()):
+            if isinstance(body, dict):
+                yield path, str(section), _flatten(body.get('ros__parameters') or {})
+
+
+def shared_section_keys(argv) -> set:
+    """Keys of the wildcard sections (last path element ``**`` or ``*``: ``/**``, ``/ns/*``) of
+    argv's parameters files: the keys a scenario shares with every node (seed, episode_length,
+    plant_module)."""
+    return {k for _, section, keys in _sections(argv)
+            if section.rstrip('/').split('/')[-1] in ('**', '*') for k in keys}
+
+
+def section_node_names(argv) -> set:
+    """The node names (last path element) of the non-wildcard sections of argv's parameters files."""
+    return {section.rstrip('/').split('/')[-1] for _, section, _ in _sections(argv)} - {'**', '*'}
+
+
+def check_node_parameters(node, argv) -> None:
+    """:func:`check_known_parameters`, except that a key the files' wildcard sections also set
+    (:func:`shared_section_keys`) is not an error for a node that does not declare it.
+
+    The graph plan writes the run's shared values (``--seed``, ``--episode-length``) into every
+    node's own section of its overrides file; a controller, which has no seed, must take that.
+    A key that only the node's own section or a ``-p`` sets and that it does not declare (a typo
+    such as ``bufer``) is a ValueError naming the closest declared name.
+    """
+    import difflib
+    declared = list(node.get_parameters_by_prefix('').keys()) + ['use_sim_time']
+    shared = shared_section_keys(argv)
+    for key, where in node_specific_keys(argv, node.get_name()).items():
+        if key in declared or key.startswith('qos_overrides.') or key in shared:
+            continue
+        close = difflib.get_close_matches(key, declared, n=1)
+        hint = f'; did you mean {close[0]!r}?' if close else ''
+        raise ValueError(f'unknown parameter {key!r} for node {node.get_name()} (from {where}){hint}')

@@ -569,14 +569,28 @@ def _example_controllers():
 
 def _plant_entry():
     from improper_mixer.plants import ControllerKind, PlantSpec
+    from improper_mixer.plants import NodeParameter as P
     linear_feedback = ControllerKind(
         'linear_feedback', build_controller, 'linear_feedback_controller', 'geometry_msgs/msg/WrenchStamped',
         interleaved_state=True, state_dim=lambda params: 4,
-        defaults={'gain_mode': 'lqr', 'delta': 'symmetric'}, examples=_example_controllers)
+        defaults={'gain_mode': 'lqr', 'delta': 'symmetric', 'gain': None, 'delta_seed': None, 'delta_scale': None},
+        examples=_example_controllers,
+        parameters={'gain_mode': P(f'the feedback gain: one of {", ".join(GAIN_MODES)} (u = -K x)'),
+                    'delta': P(f'preset of Delta for the lqr_plus/minus_delta modes: one of {", ".join(_DELTA_PRESETS)}'),
+                    'gain': P("gain_mode given: K, 4 numbers", type='double_array'),
+                    'delta_seed': P('seed of Delta = delta_scale * N(0, 0.1^2)^4 (unset: the preset\'s)',
+                                    type='integer', range=(0, 1 << 31)),
+                    'delta_scale': P("scale of Delta (unset: the preset's)", type='double')})
     return PlantSpec('cartpole', build_plant, TAU, 'cartpole_sim', 'geometry_msgs/msg/WrenchStamped',
                      (linear_feedback,), interleaved_state=True,
                      joint_names=lambda n: ['cart', 'pole'], figures=falls_figures,
-                     sample_states=_sample_states)
+                     sample_states=_sample_states,
+                     defaults={'force_mag': FORCE_MAG, 'reward': 'quadratic', 'cost_scale': DEFAULT_COST_SCALE},
+                     parameters={'force_mag': P('commands are clipped to +-force_mag newtons (> 0)',
+                                                range=(0.0, float('inf'))),
+                                 'reward': P(f'per-tick reward: one of {", ".join(_REWARDS)}'),
+                                 'cost_scale': P('the stage cost that maps to reward 0 (> 0)',
+                                                 range=(0.0, float('inf')))})
 
 
 #: This plant's entry in :mod:`improper_mixer.plants` (state: JointState name=[cart, pole],

@@ -4,8 +4,15 @@ The kinds and how each builds its controller are the plants' registry entries
 (:class:`improper_mixer.plants.ControllerKind`); this node is the same for all of them. Each node
 subscribes ``state_topic`` (default ``plant/state``, relative: the scenario's namespace),
 computes ``controller.act(state[None])`` with the same numpy object the offline batch uses (so the
-action is bit-identical), and publishes it on ``~/command`` with header.stamp copied from the
-state it answers.
+action is bit-identical), and publishes it on ``command_topic`` (default ``~/command``: the
+``<controller>/command`` the mixer's inputs default to) with header.stamp copied from the state
+it answers.
+
+Every parameter is declared with a description (the kind's registry entry: ``defaults`` and
+``parameters``) and is read-only while the node runs (a changed controller would make the learned
+weights meaningless); a key set for this node that it does not declare is refused with the
+closest name (keys of the scenario's shared ``/**`` section are not); a ``-p`` beats the
+parameters files.
 
 * ``linear_feedback_controller`` (kind linear_feedback): parameters ``gain_mode`` (lqr |
   lqr_plus_delta | lqr_minus_delta | given), ``gain`` (double[4], for given), ``delta``
@@ -25,8 +32,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from improper_mixer import plants
+from improper_mixer.ros_util import check_node_parameters, cli_parameter_overrides, node_name_from_args
 
-from .node_common import (STREAM_QOS, StateCodec, command_codec, declare_defaults, parameters_dict,
+from .node_common import (STREAM_QOS, ParameterEntry, StateCodec, command_codec, declare_entries, entries_from_spec,
                           parse_joint_state, run_node)
 
 __all__ = ['ControllerNode', 'linear_feedback_main', 'queue_controller_main', 'main']
@@ -35,21 +43,40 @@ __all__ = ['ControllerNode', 'linear_feedback_main', 'queue_controller_main', 'm
 class ControllerNode(Node):
     """A base controller behind the protocol: state in, stamped command out."""
 
-    def __init__(self, node_name: str, *, kind: str | None = None, **kwargs):
-        kwargs.setdefault('allow_undeclared_parameters', True)
-        kwargs.setdefault('automatically_declare_parameters_from_overrides', True)
+    def __init__(self, node_name: str, *, kind: str | None = None, argv=None, **kwargs):
+        """``kind``: the controller kind (None: the node's parameter ``kind``, the generic
+        executable); ``argv``: the process's arguments (their ``-p`` values beat every parameters
+        file; unknown keys for this node are refused)."""
+        argv = list(argv or [])
+        cli = cli_parameter_overrides(argv, node_name_from_args(argv, node_name))
+        if cli:
+            kwargs['parameter_overrides'] = list(kwargs.get('parameter_overrides') or []) + cli
         super().__init__(node_name, **kwargs)
+        try:
+            self._configure(kind, argv)
+        except BaseException:
+            self.destroy_node()  # a node that cannot run lets go of DDS now (ros_util.fail)
+            raise
+
+    def _configure(self, kind, argv):
+        generic = [ParameterEntry('kind', kind or '', 'the registered controller kind (improper_mixer.plants)'),
+                   ParameterEntry('plant_module', '', "module that registers the kind, imported first; '' = none")]
+        params = declare_entries(self, generic)
         if kind is None:  # the generic executable: the kind is the node's parameter
-            if not self.has_parameter('kind'):
+            if not params.get('kind'):
                 raise ValueError(f'node {self.get_name()} needs the parameter kind (a registered controller kind)')
-            kind = str(self.get_parameter('kind').value)
-        module = self.get_parameter('plant_module').value if self.has_parameter('plant_module') else None
-        self.spec = plants.controller_kind(kind, module or None)
-        declare_defaults(self, self.spec.node_defaults())
-        params = parameters_dict(self)
-        if params.get('kind', kind) != kind:
+            kind = str(params['kind'])
+        elif params['kind'] != kind:
             raise ValueError(f"node {self.get_name()} runs kind {kind!r} but its parameter kind is {params['kind']!r}")
-        params['kind'] = kind
+        self.spec = plants.controller_kind(kind, params.get('plant_module') or None)
+        topics = [ParameterEntry('state_topic', 'plant/state', "the plant's state (relative: the namespace's)"),
+                  ParameterEntry('command_topic', '~/command', "where this controller's commands go (default "
+                                 '<node name>/command, what the mixer reads for a controller of this name)')]
+        own = entries_from_spec({k: v for k, v in self.spec.defaults.items() if k not in ('kind', 'state_topic')},
+                                self.spec.parameters, f'controller kind {kind}')
+        params.update(declare_entries(self, topics))
+        params.update(declare_entries(self, own))
+        check_node_parameters(self, argv)
         self.kind = kind
         self.controller = self.spec.build(self.get_name(), params)
         # The state size the kind expects; a resizable kind (the queues) takes whatever number of
@@ -60,7 +87,7 @@ class ControllerNode(Node):
         msg_class = command_codec(self.command_type, 1).msg_class
         self.malformed = 0
         self.answered = 0
-        self.pub = self.create_publisher(msg_class, '~/command', STREAM_QOS)
+        self.pub = self.create_publisher(msg_class, str(params['command_topic']), STREAM_QOS)
         self.sub = self.create_subscription(JointState, str(params['state_topic']), self._on_state, STREAM_QOS,
                                             raw=True)
         self.get_logger().info(f'{kind} controller {self.get_name()} ({self.controller!r}), state from '
@@ -91,16 +118,17 @@ class ControllerNode(Node):
 
 
 def linear_feedback_main(args=None) -> int:
-    return run_node(lambda: ControllerNode('linear_feedback', kind='linear_feedback'), args)
+    return run_node(lambda argv: ControllerNode('linear_feedback', kind='linear_feedback', argv=argv), args,
+                    'linear_feedback')
 
 
 def queue_controller_main(args=None) -> int:
-    return run_node(lambda: ControllerNode('queue_controller', kind='queue'), args)
+    return run_node(lambda argv: ControllerNode('queue_controller', kind='queue', argv=argv), args, 'queue_controller')
 
 
 def main(args=None) -> int:
     """``ros2 run improper_mixer controller``: any registered kind, named by the parameter ``kind``."""
-    return run_node(lambda: ControllerNode('controller'), args)
+    return run_node(lambda argv: ControllerNode('controller', argv=argv), args, 'controller')
 
 
 if __name__ == '__main__':

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import array
 import math
+import sys
 
 import numpy as np
 import rclpy
@@ -30,11 +31,12 @@ from improper_mixer.cdr import STAMP as _STAMP
 from improper_mixer.cdr import (JointStatePacker, WrenchPacker, pack_clock, parse_joint_state,  # noqa: F401
                                 parse_wrench_force_x)
 from improper_mixer.ros_util import (CLOCK_QOS, DEFAULT_EXECUTOR, LATCHED_QOS, STREAM_QOS,  # noqa: F401
-                                     make_executor, spin_nodes, stamp_ns)
+                                     check_params_files, fail, make_executor, node_name_from_args, spin_nodes,
+                                     stamp_ns)
 
 __all__ = ['STREAM_QOS', 'LATCHED_QOS', 'CLOCK_QOS', 'StateCodec', 'WrenchCommandCodec', 'JointCommandCodec', 'command_codec', 'JointStatePacker',
            'WrenchPacker', 'pack_clock', 'parse_joint_state', 'parse_wrench_force_x', 'declare_defaults',
-           'parameters_dict', 'make_executor', 'spin_nodes', 'run_node', 'stamp_ns', 'DEFAULT_EXECUTOR']
+           'parameters_dict', 'ParameterEntry', 'entries_from_spec', 'coerce_parameter', 'declare_entries', 'make_executor', 'spin_nodes', 'run_node', 'stamp_ns', 'DEFAULT_EXECUTOR']
 
 # QoS, executors and the spin loop are shared with the mixer (improper_mixer.ros_util). The hot loop
 # reads and writes serialized messages (subscriptions with raw=True, publish(bytes)) through
@@ -153,21 +155,142 @@ def command_codec(type_name: str, action_dim: int):
     raise ValueError(f'unsupported command type {type_name!r}')
 
 
-def declare_defaults(node, defaults: dict) -> None:
-    """Declare every parameter of ``defaults`` the overrides did not already declare.
+class ParameterEntry:
+    """One parameter a node declares: name, default (None: unset unless given), ROS type name
+    (:data:`improper_mixer.plants.PARAMETER_TYPES`), description, inclusive range of a number,
+    and whether ``ros2 param set`` may change it while the node runs (otherwise read-only)."""
 
-    The nodes are created with ``automatically_declare_parameters_from_overrides``: whatever the
-    scenario file (or ``-p``) sets is declared with its own type, so an integer where a double is
-    expected (``rate: 100``) does not fail; the defaults fill in the rest with dynamic typing.
+    __slots__ = ('name', 'default', 'type', 'description', 'range', 'dynamic')
+
+    def __init__(self, name, default, description, type=None, range=None, dynamic=False):  # noqa: A002
+        self.name = name
+        self.default = default
+        self.type = type or _type_of(name, default)
+        self.description = description
+        self.range = range
+        self.dynamic = bool(dynamic)
+
+
+def _type_of(name, value) -> str:
+    if isinstance(value, bool):
+        return 'bool'
+    if isinstance(value, int):
+        return 'integer'
+    if isinstance(value, float):
+        return 'double'
+    if isinstance(value, str):
+        return 'string'
+    if isinstance(value, (list, tuple)) and value:
+        inner = _type_of(name, value[0])
+        if inner in ('integer', 'double', 'string') and all(_type_of(name, v) in (inner, 'integer') for v in value):
+            return 'double_array' if any(isinstance(v, float) for v in value) else inner + '_array'
+    raise ValueError(f'parameter {name!r}: cannot tell the ROS type of the default {value!r}; give '
+                     'the type (improper_mixer.plants.NodeParameter(type=...))')
+
+
+def entries_from_spec(defaults, infos, owner: str) -> list:
+    """:class:`ParameterEntry` rows of a registry entry's ``defaults`` and ``parameters``
+    (:class:`improper_mixer.plants.NodeParameter`); a parameter without one gets a generic description."""
+    out = []
+    for name, default in defaults.items():
+        info = infos.get(name)
+        if info is None:
+            out.append(ParameterEntry(name, default, f'parameter of {owner} (default {default!r})'))
+        else:
+            out.append(ParameterEntry(name, default, info.description, info.type, info.range))
+    return out
+
+
+_ROS_TYPES = {'bool': Parameter.Type.BOOL, 'integer': Parameter.Type.INTEGER, 'double': Parameter.Type.DOUBLE,
+              'string': Parameter.Type.STRING, 'integer_array': Parameter.Type.INTEGER_ARRAY,
+              'double_array': Parameter.Type.DOUBLE_ARRAY, 'string_array': Parameter.Type.STRING_ARRAY}
+_WHAT = {'bool': 'true or false', 'integer': 'an integer', 'double': 'a number', 'string': 'a string',
+         'integer_array': 'a list of integers', 'double_array': 'a list of numbers',
+         'string_array': 'a list of strings'}
+
+
+def coerce_parameter(entry: ParameterEntry, value):
+    """``value`` (as the overrides gave it) as ``entry.type``, or ValueError naming the parameter.
+
+    Widenings only: an integer where a number is expected (``rate: 100``), an integral float
+    where an integer is (``buffer: 500.0``); an empty list is unset (None)."""
+    if value is None:
+        return None
+    kind = entry.type
+
+    def scalar(v, k):
+        if k == 'bool' and isinstance(v, bool):
+            return v
+        if k == 'string' and isinstance(v, str):
+            return v
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return _BAD
+        if k == 'double':
+            return float(v)
+        if k == 'integer' and (isinstance(v, int) or (math.isfinite(v) and v == int(v))):
+            return int(v)
+        return _BAD
+
+    if kind.endswith('_array'):
+        if isinstance(value, (array.array, tuple)) or type(value).__name__ == 'ndarray':
+            value = list(value)
+        if not isinstance(value, list):
+            out = _BAD
+        else:
+            out = [scalar(v, kind[:-6]) for v in value]
+            out = _BAD if any(v is _BAD for v in out) else (out or None)
+    else:
+        out = scalar(value, kind)
+    if out is _BAD:
+        raise ValueError(f'parameter {entry.name!r} must be {_WHAT[kind]}, got {value!r}')
+    if entry.range is not None and out is not None and not kind.endswith('_array'):
+        low, high = entry.range
+        if not (low <= out <= high):
+            raise ValueError(f'parameter {entry.name!r} must lie in [{low}, {high}], got {out!r}')
+    return out
+
+
+_BAD = object()
+
+
+def declare_entries(node, entries) -> dict:
+    """Declare every entry on ``node`` with its type, description, range and read-only flag, and
+    return ``{name: value}`` of the set ones (a parameter with no default and no override is
+    declared by type and left out).
+
+    Each parameter is first declared with dynamic typing to read what the overrides give, then
+    checked (:func:`coerce_parameter`) and declared again, statically typed: so a file's integer
+    for a number is taken, a wrong type or value is refused naming the parameter, and
+    ``ros2 param set`` is held to the declared type by rclpy. Parameters that are not ``dynamic``
+    are read-only: rclpy refuses to set them ("Trying to set a read-only parameter").
     """
-    from rcl_interfaces.msg import ParameterDescriptor
-    for name, value in defaults.items():
-        if not node.has_parameter(name):
-            if isinstance(value, (list, tuple)) and not value:
-                node.declare_parameter(name, Parameter.Type.STRING_ARRAY,
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+    values = {}
+    for e in entries:
+        first = node.declare_parameter(e.name, None if e.default in (None, [], ()) else e.default,
                                        ParameterDescriptor(dynamic_typing=True))
-            else:
-                node.declare_parameter(name, value, ParameterDescriptor(dynamic_typing=True))
+        value = coerce_parameter(e, None if first.type_ == Parameter.Type.NOT_SET else first.value)
+        node.undeclare_parameter(e.name)
+        descriptor = ParameterDescriptor(description=e.description, read_only=not e.dynamic)
+        if e.range is not None and e.type == 'double':
+            descriptor.floating_point_range = [FloatingPointRange(from_value=float(e.range[0]),
+                                                                  to_value=float(e.range[1]))]
+        elif e.range is not None and e.type == 'integer':
+            descriptor.integer_range = [IntegerRange(from_value=int(e.range[0]), to_value=int(e.range[1]), step=1)]
+        if value is None:
+            descriptor.additional_constraints = 'unset unless given'
+            node.declare_parameter(e.name, _ROS_TYPES[e.type], descriptor, ignore_override=True)
+        else:
+            node.declare_parameter(e.name, value, descriptor, ignore_override=True)
+            values[e.name] = value
+    return values
+
+
+def declare_defaults(node, defaults: dict) -> None:
+    """Declare every parameter of ``defaults`` not declared yet, typed by its default (kept for
+    nodes outside this package; the project's nodes use :func:`declare_entries`)."""
+    declare_entries(node, [ParameterEntry(k, v, f'default {v!r}') for k, v in defaults.items()
+                           if not node.has_parameter(k)])
 
 
 def parameters_dict(node) -> dict:
@@ -183,25 +306,38 @@ def parameters_dict(node) -> dict:
     return out
 
 
-def run_node(factory, args=None) -> int:
-    """``main`` of a node process in the ros2/examples style: init, spin, clean exit on SIGINT/SIGTERM."""
-    node = None
-    code = 0
+def run_node(factory, args=None, name: str = 'node') -> int:
+    """``main`` of a node process in the ros2/examples style: init, spin, clean exit on SIGINT/SIGTERM.
+
+    ``factory(argv)`` builds the node from the process's arguments (``-p`` overrides beat the
+    parameters files: :func:`improper_mixer.ros_util.cli_parameter_overrides`). A bad parameters
+    file, bad ``--ros-args`` or a bad parameter is one line ``[<node>] error: ...`` and exit
+    code 2 (:func:`improper_mixer.ros_util.fail`); so is a node that refuses to run after start
+    (its ``done`` future set with ``exit_code`` 2, e.g. a second plant on its topics).
+    """
+    from rclpy.exceptions import ParameterException
+
+    argv = list(sys.argv if args is None else args)
+    name = node_name_from_args(argv, name)
     try:
-        rclpy.init(args=args)
-        node = factory()
-        spin_nodes([node])
+        check_params_files(argv)
+        rclpy.init(args=argv)
+    except ValueError as exc:
+        fail(name, str(exc))
+    except Exception as exc:  # noqa: BLE001 - rcl's argument errors (RCLError)
+        fail(name, f'cannot start with these arguments: {str(exc).splitlines()[0]}')
+    try:
+        node = factory(argv)
+    except (ValueError, ParameterException) as exc:  # a bad parameter: say which, without a traceback
+        fail(name, str(exc))
+    try:
+        spin_nodes([node], until=getattr(node, 'done', None))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ValueError as exc:  # a bad parameter: say which, without a traceback
-        import sys
-        print(f'error: {exc}', file=sys.stderr, flush=True)
-        code = 2
     finally:
-        if node is not None:
-            closer = getattr(node, 'close', None)
-            if closer is not None:
-                closer()
-            node.destroy_node()
+        closer = getattr(node, 'close', None)
+        if closer is not None:
+            closer()
+        node.destroy_node()
         rclpy.try_shutdown()
-    return code
+    return int(getattr(node, 'exit_code', 0) or 0)

@@ -140,6 +140,13 @@ class PathGraph:
         self._q = np.minimum(self.buffer, np.maximum(self._q - d, 0.0) + (noise < self.arrival_rates))
         return self._q.copy(), reward, np.zeros(b, dtype=bool)
 
+    def admissible_commands(self) -> dict:
+        """The service vectors :meth:`step` accepts (:func:`improper_mixer.plants.admissible_commands`):
+        0/1 entries, no two adjacent links served together (an independent set)."""
+        n = self.n_links
+        return {'lower': [0.0] * n, 'upper': [1.0] * n, 'values': [0.0, 1.0],
+                'at_most_one': [[j - 1, j] for j in range(1, n)]}
+
     def compiled_ticks(self, controllers):
         """The compiled loop of :mod:`improper_mixer.compiled` for :class:`MaxWeight`,
         :class:`MaxEgressRate` and :class:`FixedSet` controllers of this network, or None (another
@@ -271,6 +278,9 @@ class _SetController:
         """Service vectors (B, N) of the chosen set indices (ties already went to the first set)."""
         return self._m.take(best_set, axis=0)
 
+    def __repr__(self):
+        return f'{type(self).__name__}(n_links={self.n_links}, name={self.name!r})'
+
 
 class MaxWeight(_SetController):
     """Max Weight: serve the independent set with the largest total backlog (ties: first set)."""
@@ -319,6 +329,9 @@ class FixedSet:
     def act(self, states) -> np.ndarray:
         s = _states(states, self.n_links)
         return np.repeat(self._d[None], len(s), axis=0)
+
+    def __repr__(self):
+        return f'FixedSet({list(self.links)}, n_links={self.n_links}, name={self.name!r})'
 
 
 def path_graph_controllers(n_links: int = 4):
@@ -449,12 +462,18 @@ def delay_figures(experiment, probabilities, seed, *, delay_kw=None, **options) 
 
 
 def _plant_entry():
+    from improper_mixer.plants import NodeParameter as P
     from improper_mixer.plants import PlantSpec
 
     from .queues import QUEUE_CONTROLLER, sample_queue_states
     return PlantSpec('path_graph', build_plant, 0.01, 'queue_sim', 'sensor_msgs/msg/JointState', (QUEUE_CONTROLLER,),
                      joint_names=lambda n: [f'queue_{i + 1}' for i in range(n)], figures=delay_figures,
-                     sample_states=sample_queue_states)
+                     sample_states=sample_queue_states,
+                     defaults={'n_links': 4, 'arrival_rates': [PAPER_ARRIVAL_RATE], 'buffer': DEFAULT_BUFFER},
+                     parameters={'n_links': P('N, the number of links on the path (adjacent links interfere)',
+                                              range=(1, 1 << 31)),
+                                 'arrival_rates': P('Bernoulli arrival rates in [0, 1]: one for every link, or N'),
+                                 'buffer': P('queue capacity B: packets beyond it are dropped', range=(1, 1 << 31))})
 
 
 #: This plant's entry in :mod:`improper_mixer.plants` (state: JointState name=[queue_1..queue_N],

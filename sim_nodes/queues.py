@@ -172,6 +172,11 @@ class TwoQueues:
         self._q = np.minimum(self.buffer, np.maximum(self._q - d, 0.0) + arrivals)
         return self._q.copy(), reward, np.zeros(b, dtype=bool)
 
+    def admissible_commands(self) -> dict:
+        """The service vectors :meth:`step` accepts (:func:`improper_mixer.plants.admissible_commands`):
+        0/1 entries, at most one queue served (one server)."""
+        return {'lower': [0.0, 0.0], 'upper': [1.0, 1.0], 'values': [0.0, 1.0], 'at_most_one': [[0, 1]]}
+
     def compiled_ticks(self, controllers):
         """The compiled loop of :mod:`improper_mixer.compiled` for :class:`AlwaysServe` and
         :class:`LongestQueueFirst` controllers, or None (another controller, or no numba)."""
@@ -246,6 +251,9 @@ class AlwaysServe:
         out[:, self.queue - 1] = 1.0
         return out
 
+    def __repr__(self):
+        return f'AlwaysServe(queue={self.queue}, name={self.name!r}, n_queues={self.n_queues})'
+
 
 class LongestQueueFirst:
     """LQF: serve the longer non-empty queue; ties go to queue 1; serve nothing if both are empty."""
@@ -261,6 +269,9 @@ class LongestQueueFirst:
         out[:, 0] = first
         out[:, 1] = ~first & (q2 > 0)
         return out
+
+    def __repr__(self):
+        return f'LongestQueueFirst(name={self.name!r})'
 
 
 def paper_nonstationary_schedule(switch_every: int = 100000):
@@ -398,13 +409,27 @@ def _example_controllers():
 
 def _plant_entry():
     from improper_mixer.plants import ControllerKind, PlantSpec
+    from improper_mixer.plants import NodeParameter as P
     queue = ControllerKind('queue', build_queue_controller, 'queue_controller', 'sensor_msgs/msg/JointState',
                            state_dim=lambda params: int(params.get('n_links', 2)), resizable=True,
-                           defaults={'policy': 'always', 'queue': 1, 'n_links': 4},
-                           examples=_example_controllers)
+                           defaults={'policy': 'always', 'queue': 1, 'n_links': 4, 'set': None},
+                           examples=_example_controllers,
+                           parameters={'policy': P(f'scheduling policy: one of {", ".join(QUEUE_POLICIES)} '
+                                                   '(always, lqf: two queues; the rest: the path graph)'),
+                                       'queue': P('policy always: the queue served in every slot (1-based)',
+                                                  range=(1, 1 << 31)),
+                                       'n_links': P('path-graph policies: the number of links N', range=(1, 1 << 31)),
+                                       'set': P('policy fixed_set: the independent set served (1-based links)',
+                                                type='integer_array')})
     plant = PlantSpec('two_queues', build_plant, 0.01, 'queue_sim', 'sensor_msgs/msg/JointState', (queue,),
                       joint_names=lambda n: [f'queue_{i + 1}' for i in range(n)], figures=_bound_figures,
-                      phases=schedule_phases, sample_states=sample_queue_states)
+                      phases=schedule_phases, sample_states=sample_queue_states,
+                      defaults={'arrival_rates': [0.49, 0.49], 'schedule_episodes': None, 'buffer': DEFAULT_BUFFER},
+                      parameters={'arrival_rates': P('Bernoulli arrival rates (lambda_1, lambda_2) in [0, 1]; '
+                                                     'several pairs, flattened, form a schedule'),
+                                  'schedule_episodes': P('global episode indices where the next rate pair takes '
+                                                         'over (one fewer than the pairs)', type='integer_array'),
+                                  'buffer': P('queue capacity B: packets beyond it are dropped', range=(1, 1 << 31))})
     return queue, plant
 
 

@@ -1,13 +1,16 @@
 """The simulator node shared by every plant: a numpy BatchPlant of batch size 1 behind the lockstep protocol.
 
-Topics and service (relative, so a scenario runs in its namespace; see docs/design.md):
+Topics and service, relative to the node's namespace (not to its name: ``-r __node:=sim`` keeps
+the graph connected; see docs/design.md):
 
-* publishes ``~/state`` (sensor_msgs/JointState, stamped with sim time), ``~/reward``
+* publishes ``plant/state`` (sensor_msgs/JointState, stamped with sim time), ``plant/reward``
   (JointState name=[reward, terminated], stamped with the state the step started from) and
-  ``/clock`` (rosgraph_msgs/Clock) every tick;
-* subscribes ``~/command`` (the plant's command type in :mod:`improper_mixer.plants`:
+  ``/clock`` (rosgraph_msgs/Clock) every tick, and ``plant/admissible`` once, latched
+  (std_msgs/String, the JSON of :func:`improper_mixer.plants.admissible_commands` plus
+  ``plant``, ``command_type`` and ``encoding``: the commands the plant accepts);
+* subscribes ``plant/command`` (the plant's command type in :mod:`improper_mixer.plants`:
   WrenchStamped for the cartpole, JointState for the queues);
-* serves ``~/reset`` (std_srvs/Trigger): the k-th reset (k = 0, 1, ...) starts block k of the
+* serves ``plant/reset`` (std_srvs/Trigger): the k-th reset (k = 0, 1, ...) starts block k of the
   plant stream ``EpisodeStream(seed, PLANT, stride)``, draws the start noise, resets the model
   (``episodes=[k]``), advances sim time by ``dt``, publishes /clock and the new state and answers
   ``episode=<k> stamp_ns=<int>``.
@@ -16,34 +19,87 @@ Lockstep (``mode: lockstep``): one step per command whose header.stamp equals th
 state's stamp; commands for any other stamp are ignored (counted). Real time (``mode: realtime``):
 a wall timer at ``rate`` Hz steps with the latest command; with none, or one more than
 ``stale_ticks`` ticks old, the plant's neutral action is applied. Non-finite or malformed
-commands are rejected (counted, warned about at most once per 5 s) and the neutral action applied
-in their place (lockstep: the step still happens, so the loop does not stall).
+commands are rejected, and so are finite commands the model does not accept (a service vector
+[1, 1] with one server: :func:`improper_mixer.plants.command_problem`); each is counted (the
+stats line), warned about at most once per 5 s, and the neutral action applied in its place
+(lockstep: the step still happens, so the loop does not stall). No command kills the plant.
 
-Before the first reset the node publishes nothing: sim time starts at 0 and the first state
-(stamp = dt) comes with the first reset. Steps taken in real-time mode before a reset are skipped.
+One plant per topic: until its first reset the node watches ``plant/state`` for other
+publishers (a subscription's matched events, no polling); another plant there (a second run,
+a node started by hand) is an error and the node exits with code 2. Limits: after the first
+reset it no longer watches (a plant that appears later sees this one and refuses); a plant
+killed moments before is still on the graph until its DDS lease expires, so a replacement
+started at once refuses too (``exclusive: false`` turns the check off).
+
+Parameters are declared, each with a description (``ros2 param describe``): the generic ones
+below and the plant's own (its registry entry's ``defaults`` and ``parameters``). Only ``rate``
+and ``stale_ticks`` in real-time mode may change while the node runs (``ros2 param set``); the
+rest are read-only. A key set for this node that it does not declare is refused, naming the
+closest one; a ``-p`` beats the parameters files.
+
+Before the first reset the node publishes nothing but ``plant/admissible``: sim time starts at 0
+and the first state (stamp = dt) comes with the first reset. Steps taken in real-time mode
+before a reset are skipped.
 
 The physics is the model's own ``step``: the same noise, the same function, so an offline batch
 and this node produce the same numbers bit for bit.
 """
 from __future__ import annotations
 
+import json
 import sys
 
 import numpy as np
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
+from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from improper_mixer import plants
 from improper_mixer.cdr import STAMP as _STAMP
 from improper_mixer.plant import noise_stride
+from improper_mixer.ros_util import (check_node_parameters, cli_parameter_overrides, node_name_from_args,
+                                     section_node_names)
 from improper_mixer.streams import PLANT, EpisodeStream
 
-from .node_common import (CLOCK_QOS, STREAM_QOS, JointStatePacker, StateCodec, command_codec, declare_defaults,
-                          pack_clock, parameters_dict, run_node)
+from .node_common import (CLOCK_QOS, LATCHED_QOS, STREAM_QOS, JointStatePacker, ParameterEntry, StateCodec,
+                          command_codec, declare_entries, entries_from_spec, pack_clock, run_node)
 
-__all__ = ['SimNode', 'main']
+__all__ = ['SimNode', 'main', 'STATE_TOPIC', 'REWARD_TOPIC', 'COMMAND_TOPIC', 'RESET_SERVICE', 'ADMISSIBLE_TOPIC',
+           'GENERIC_PARAMETERS']
+
+STATE_TOPIC = 'plant/state'
+REWARD_TOPIC = 'plant/reward'
+COMMAND_TOPIC = 'plant/command'
+RESET_SERVICE = 'plant/reset'
+ADMISSIBLE_TOPIC = 'plant/admissible'
+#: How a command message carries the action row, by command type (``encoding`` in plant/admissible).
+ENCODINGS = {'sensor_msgs/msg/JointState': 'position', 'geometry_msgs/msg/WrenchStamped': 'wrench.force.x'}
+
+_BIG = 1 << 31
+
+
+def GENERIC_PARAMETERS(default_plant: str) -> list:  # noqa: N802 - a table, built per default plant
+    """The simulator's own parameters (the plant's come from its registry entry)."""
+    return [
+        ParameterEntry('plant', default_plant, 'the registered plant to simulate (improper_mixer.plants)'),
+        ParameterEntry('plant_module', '', "module that registers the plant, imported first; '' = none"),
+        ParameterEntry('seed', 0, "the run's seed: the plant stream's noise blocks", range=(0, _BIG)),
+        ParameterEntry('episode_length', 30, 'ticks per episode (lt): the stride of the noise blocks',
+                       range=(1, _BIG)),
+        ParameterEntry('mode', 'lockstep', 'lockstep (one step per command for the current stamp) or realtime'),
+        ParameterEntry('rate', 50.0, 'realtime mode: steps per second (> 0); settable while running in realtime',
+                       range=(0.0, float('inf'))),
+        ParameterEntry('dt', 0.0, "sim seconds per tick; 0 = the plant's own", range=(0.0, float('inf'))),
+        ParameterEntry('stale_ticks', 2, 'realtime mode: a command older than this many ticks is not applied '
+                       '(the neutral action is); settable while running in realtime', range=(0, _BIG)),
+        ParameterEntry('exclusive', True, 'refuse to run (exit 2) when another node publishes on plant/state '
+                       'before the first reset'),
+    ]
 
 
 class SimNode(Node):
@@ -51,33 +107,46 @@ class SimNode(Node):
 
     Parameters (ROS): ``plant`` (a plant of :mod:`improper_mixer.plants`: cartpole, two_queues,
     path_graph, ...), ``plant_module`` (optional: the module that registers it) and the model's
-    own (the spec's ``build`` and ``defaults``), ``seed``, ``episode_length``, ``mode`` (lockstep
-    | realtime), ``rate`` (Hz, real time), ``dt`` (sim seconds per tick; 0: the plant's
-    ``dt``), ``stale_ticks`` (real time: a command older than this many ticks is ignored).
+    own (the spec's ``defaults``), ``seed``, ``episode_length``, ``mode`` (lockstep | realtime),
+    ``rate`` (Hz, real time), ``dt`` (sim seconds per tick; 0: the plant's ``dt``),
+    ``stale_ticks`` (real time: a command older than this many ticks is ignored), ``exclusive``.
+    ``argv``: the process's arguments (their ``-p`` values beat every parameters file; unknown
+    keys for this node are refused).
     """
 
-    def __init__(self, node_name: str = 'plant', *, default_plant: str = 'two_queues', **kwargs):
-        kwargs.setdefault('allow_undeclared_parameters', True)
-        kwargs.setdefault('automatically_declare_parameters_from_overrides', True)
+    def __init__(self, node_name: str = 'plant', *, default_plant: str = 'two_queues', argv=None, **kwargs):
+        argv = list(argv or [])
+        cli = cli_parameter_overrides(argv, node_name_from_args(argv, node_name))
+        if cli:
+            kwargs['parameter_overrides'] = list(kwargs.get('parameter_overrides') or []) + cli
         super().__init__(node_name, **kwargs)
-        declare_defaults(self, {'plant': default_plant, 'seed': 0, 'episode_length': 30, 'mode': 'lockstep',
-                                'rate': 50.0, 'dt': 0.0, 'stale_ticks': 2})
-        params = parameters_dict(self)
+        try:
+            self._configure(default_plant, argv)
+        except BaseException:
+            self.destroy_node()  # a node that cannot run lets go of DDS now (ros_util.fail)
+            raise
+
+    def _configure(self, default_plant, argv):
+        generic = GENERIC_PARAMETERS(default_plant)
+        params = declare_entries(self, generic[:2])
         self.kind = str(params['plant'])
         try:
             self.spec = plants.plant_spec(self.kind, params.get('plant_module') or None)
         except ValueError as exc:
             valid = ', '.join(sorted(n for n, s in plants.registered_plants().items() if s.executable))
             raise ValueError(f'parameter plant must be one of {valid}, got {self.kind!r} ({exc})') from None
-        declare_defaults(self, dict(self.spec.defaults))
-        params = parameters_dict(self)
+        own = entries_from_spec(self.spec.defaults, self.spec.parameters, f'plant {self.kind}')
+        clash = {e.name for e in own} & {e.name for e in generic}
+        if clash:
+            raise ValueError(f'plant {self.kind}: its parameters {sorted(clash)} clash with the simulator\'s')
+        params.update(declare_entries(self, generic[2:]))
+        params.update(declare_entries(self, own))
+        check_node_parameters(self, argv)
         self.mode = str(params['mode'])
         if self.mode not in ('lockstep', 'realtime'):
             raise ValueError(f"parameter mode must be 'lockstep' or 'realtime', got {self.mode!r}")
         self.seed = int(params['seed'])
         self.episode_length = int(params['episode_length'])
-        if self.episode_length < 1:
-            raise ValueError(f'parameter episode_length must be >= 1, got {self.episode_length}')
         self.plant = self.spec.build(params)
         dt = float(params['dt']) or float(self.spec.dt)
         if not dt > 0:
@@ -85,20 +154,30 @@ class SimNode(Node):
         self.dt = dt
         self.dt_ns = int(round(dt * 1e9))
         self.rate = float(params['rate'])
-        self.stale_ns = int(params['stale_ticks']) * self.dt_ns
+        self.stale_ticks = int(params['stale_ticks'])
+        self.stale_ns = self.stale_ticks * self.dt_ns
         self.stride = noise_stride(self.plant, self.episode_length)
         self.stream = EpisodeStream(self.seed, PLANT, self.stride)
         self.d0 = int(self.plant.start_noise_dim)
         self.d = int(self.plant.step_noise_dim)
         self.neutral = [float(x) for x in np.asarray(self.plant.neutral_action, dtype=np.float64).ravel()]
         self.action_dim = int(self.plant.action_dim)
+        self.admissible = plants.admissible_commands(self.plant)
+        if self.mode == 'realtime':  # the settable ones: applied by _on_parameters_set
+            for name in ('rate', 'stale_ticks'):
+                descriptor = self.describe_parameter(name)
+                descriptor.read_only = False
+                self.set_descriptor(name, descriptor)
 
-        # Counters (logged at shutdown; also useful to tests through the node object).
+        # Counters (the stats line at shutdown; also read by tests through the node object).
         self.resets = 0
         self.steps = 0
         self.ignored = 0
         self.rejected = 0
+        self.inadmissible = 0
         self.neutral_steps = 0
+        self.exit_code = 0
+        self.done = Future()
 
         # Sim time: the current state's stamp (also as the 8 raw CDR bytes commands carry).
         self.t_ns = 0
@@ -115,21 +194,91 @@ class SimNode(Node):
         self.cmd_codec = command_codec(self.spec.command_type, self.action_dim)
         self.command_type = self.cmd_codec.type_name
 
-        self.state_pub = self.create_publisher(JointState, '~/state', STREAM_QOS)
-        self.reward_pub = self.create_publisher(JointState, '~/reward', STREAM_QOS)
+        self.state_pub = self.create_publisher(JointState, STATE_TOPIC, STREAM_QOS)
+        self.reward_pub = self.create_publisher(JointState, REWARD_TOPIC, STREAM_QOS)
         self.clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
-        self.command_sub = self.create_subscription(self.cmd_codec.msg_class, '~/command', self._on_command,
+        self.admissible_pub = self.create_publisher(String, ADMISSIBLE_TOPIC, LATCHED_QOS)
+        self.command_sub = self.create_subscription(self.cmd_codec.msg_class, COMMAND_TOPIC, self._on_command,
                                                     STREAM_QOS, raw=True)
-        self.reset_srv = self.create_service(Trigger, '~/reset', self._on_reset)
-        self.latest = None          # real time: (stamp_ns, action list) of the newest command
+        self.reset_srv = self.create_service(Trigger, RESET_SERVICE, self._on_reset)
+        self.admissible_pub.publish(String(data=self.admissible_json()))
+        # one plant per topic: matched events of a watch on our own state topic until the first reset
+        self._watch = None
+        if params['exclusive']:
+            self._watch = self.create_subscription(
+                JointState, STATE_TOPIC, lambda buf: None, STREAM_QOS, raw=True,
+                event_callbacks=SubscriptionEventCallbacks(matched=self._on_state_publishers))
+        self.latest = None          # real time: (stamp_ns, action list or None) of the newest command
         self.timer = None
         if self.mode == 'realtime':
             if not self.rate > 0:
                 raise ValueError(f'parameter rate must be > 0 in real-time mode, got {self.rate}')
             self.timer = self.create_timer(1.0 / self.rate, self._on_timer)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
+        name = self.get_name()
+        if name != 'plant' and 'plant' in section_node_names(argv) and name not in section_node_names(argv):
+            self.get_logger().warning(
+                f"this node is named {name!r}: the parameters files' sections for 'plant' do not apply to it "
+                f'(rcl matches sections by node name); its topics stay {self.resolve_topic_name(STATE_TOPIC)}, ...')
         self.get_logger().info(
             f'{self.kind} plant, {self.mode}, seed={self.seed}, episode_length={self.episode_length}, '
-            f'dt={self.dt}, noise stride={self.stride}, command type {self.command_type}')
+            f'dt={self.dt}, noise stride={self.stride}, command type {self.command_type}, '
+            f'state on {self.state_pub.topic_name}')
+
+    def admissible_json(self) -> str:
+        """What ``plant/admissible`` carries: the plant's admissible commands
+        (:func:`improper_mixer.plants.admissible_commands`) with ``plant``, ``command_type`` and
+        ``encoding`` (how a command message carries the action row)."""
+        return json.dumps({'plant': self.kind, 'command_type': self.command_type,
+                           'encoding': ENCODINGS.get(self.command_type, ''), **self.admissible}, sort_keys=True)
+
+    # -- parameters ---------------------------------------------------------------------------
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        """``ros2 param set``: rclpy has refused the read-only ones; ``rate`` and ``stale_ticks``
+        (real time) are checked here and applied by :meth:`_on_parameters_set`."""
+        for p in params:
+            if p.name == 'rate' and not (isinstance(p.value, float) and p.value > 0):
+                return SetParametersResult(successful=False, reason=f'rate must be a number > 0, got {p.value!r}')
+            if p.name == 'stale_ticks' and not (isinstance(p.value, int) and p.value >= 0):
+                return SetParametersResult(successful=False,
+                                           reason=f'stale_ticks must be an integer >= 0, got {p.value!r}')
+        return SetParametersResult(successful=True)
+
+    def _on_parameters_set(self, params) -> None:
+        for p in params:
+            if p.name == 'rate' and self.timer is not None:
+                self.rate = float(p.value)
+                self.destroy_timer(self.timer)
+                self.timer = self.create_timer(1.0 / self.rate, self._on_timer)
+                self.get_logger().info(f'rate set to {self.rate} Hz')
+            elif p.name == 'stale_ticks':
+                self.stale_ticks = int(p.value)
+                self.stale_ns = self.stale_ticks * self.dt_ns
+                self.get_logger().info(f'stale_ticks set to {self.stale_ticks}')
+
+    # -- one plant per topic ------------------------------------------------------------------
+    def _on_state_publishers(self, info) -> None:
+        """A publisher matched (or left) our watch on plant/state: ours is one; any other is a
+        second plant, and mixing two plants' states would be learning from both."""
+        if self._watch is None or info.current_count <= 1 or self.done.done():
+            return
+        topic = self.state_pub.topic_name
+        own = self.get_fully_qualified_name()
+        others = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                         for i in self.get_publishers_info_by_topic(topic)} - {own})
+        who = ', '.join(others) if others else 'another node'
+        message = (f'another publisher on {topic} ({who}): a second plant on these topics would mix its '
+                   'states with this one; stop it, use another namespace or ROS_DOMAIN_ID '
+                   '(or set exclusive: false)')
+        print(f'[{self.get_name()}] error: {message}', file=sys.stderr, flush=True)
+        self.exit_code = 2
+        self.done.set_result(False)
+
+    def _stop_watching(self) -> None:
+        if self._watch is not None:
+            self.destroy_subscription(self._watch)
+            self._watch = None
 
     # -- time and publishing -------------------------------------------------------------------
     def _advance(self) -> None:
@@ -143,6 +292,10 @@ class SimNode(Node):
 
     # -- reset --------------------------------------------------------------------------------
     def _on_reset(self, request, response):
+        if self.done.done():  # refused to run: answer nothing the mixer could take for a state
+            response.success, response.message = False, 'this plant refused to run (another plant on its topics)'
+            return response
+        self._stop_watching()
         k = self.resets
         self.stream.start(k)
         noise = self.stream.draw(self.d0).reshape(1, self.d0)
@@ -160,21 +313,24 @@ class SimNode(Node):
     # -- stepping -----------------------------------------------------------------------------
     def _on_command(self, buf) -> None:
         stamp, action, empty = self.cmd_codec.parse(buf)
-        if self.mode == 'realtime':
-            if action is None and not empty:
-                self._reject()
-            else:
-                sec, nsec = _STAMP.unpack(stamp)
-                self.latest = (sec * 1_000_000_000 + nsec, action)
-            return
-        if not self.started or stamp != self.stamp:
+        lockstep = self.mode == 'lockstep'
+        if lockstep and (not self.started or stamp != self.stamp):
             self.ignored += 1
             return
+        if action is not None:
+            problem = plants.command_problem(self.admissible, action)
+            if problem:
+                self._reject_inadmissible(action, problem)
+                action = None
+        elif not empty:  # empty: the mixer's safe command, a default message (no service, no force)
+            self._reject()
+        if not lockstep:
+            sec, nsec = _STAMP.unpack(stamp)
+            self.latest = (sec * 1_000_000_000 + nsec, action)
+            return
         if action is None:
-            if empty:  # the mixer's safe command: a default message, no service / zero force
+            if empty:
                 self.neutral_steps += 1
-            else:
-                self._reject()
             action = self.neutral
         self._step(action)
 
@@ -194,9 +350,18 @@ class SimNode(Node):
         self.get_logger().warning(f'rejected a non-finite or malformed command ({self.rejected} so far); '
                                   'applying the neutral action', throttle_duration_sec=5.0)
 
+    def _reject_inadmissible(self, action, problem) -> None:
+        self.inadmissible += 1
+        self.get_logger().warning(f'rejected an inadmissible command {action} ({problem}; {self.inadmissible} so '
+                                  'far); applying the neutral action', throttle_duration_sec=5.0)
+
     def _step(self, action) -> None:
         noise = self.stream.draw(self.d).reshape(1, self.d)
-        states, rewards, terminated = self.plant.step(np.array([action], dtype=np.float64), noise)
+        try:
+            states, rewards, terminated = self.plant.step(np.array([action], dtype=np.float64), noise)
+        except ValueError as exc:  # the model refused what its admissible_commands let through
+            self._reject_inadmissible(action, str(exc))
+            states, rewards, terminated = self.plant.step(np.array([self.neutral], dtype=np.float64), noise)
         self.steps += 1
         term = bool(terminated[0])
         self.terminated = term
@@ -206,7 +371,8 @@ class SimNode(Node):
 
     def stats(self) -> dict:
         return {'resets': self.resets, 'steps': self.steps, 'ignored_commands': self.ignored,
-                'rejected_commands': self.rejected, 'neutral_steps': self.neutral_steps}
+                'rejected_commands': self.rejected, 'inadmissible_commands': self.inadmissible,
+                'neutral_steps': self.neutral_steps}
 
     def close(self) -> None:
         text = 'plant stats: ' + ', '.join(f'{k}={v}' for k, v in self.stats().items())
@@ -217,4 +383,4 @@ class SimNode(Node):
 
 
 def main(args=None, default_plant: str = 'two_queues') -> int:
-    return run_node(lambda: SimNode(default_plant=default_plant), args)
+    return run_node(lambda argv: SimNode(default_plant=default_plant, argv=argv), args, 'plant')

@@ -63,10 +63,11 @@ TANK_MODULE = textwrap.dedent('''
 
 
     VALVE = ControllerKind('valve', build_valve, GENERIC_CONTROLLER_EXECUTABLE, 'sensor_msgs/msg/JointState',
-                           state_dim=lambda params: 1, defaults={'mode': 'fixed', 'opening': 0.5},
+                           state_dim=lambda params: 1, defaults={'mode': 'fixed', 'opening': 0.5, 'gain': 0.0},
                            examples=lambda: [Valve('shut', opening=0.0), Valve('p', gain=0.7)])
     PLANT = PlantSpec('tank', lambda params: Tank(params.get('inflow', 0.5)), 0.1, GENERIC_SIM_EXECUTABLE,
-                      'sensor_msgs/msg/JointState', (VALVE,), joint_names=lambda n: ['level'])
+                      'sensor_msgs/msg/JointState', (VALVE,), joint_names=lambda n: ['level'],
+                      defaults={'inflow': 0.5})
 ''')
 
 TANK_SCENARIO = textwrap.dedent('''
