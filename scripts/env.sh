@@ -1,6 +1,8 @@
 # Sourced by every project script: the ROS 2 environment of this checkout.
 # Keeps DDS discovery on this machine (the default multicasts out of it).
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+# The wheels are ROS 2 Jazzy; tools that branch on the distribution (ros2 CLI, rosdep) read this.
+export ROS_DISTRO=jazzy
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
 IMPROPER_MIXER_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export IMPROPER_MIXER_ROOT

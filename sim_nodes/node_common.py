@@ -330,6 +330,13 @@ def run_node(factory, args=None, name: str = 'node') -> int:
         node = factory(argv)
     except (ValueError, ParameterException) as exc:  # a bad parameter: say which, without a traceback
         fail(name, str(exc))
+    except (KeyboardInterrupt, ExternalShutdownException):  # stopped while starting: as asked
+        rclpy.try_shutdown()
+        return 0
+    except Exception:  # noqa: BLE001 - rcl calls fail once SIGINT has shut the context down
+        if rclpy.ok():
+            raise
+        return 0
     try:
         spin_nodes([node], until=getattr(node, 'done', None))
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -25,11 +25,14 @@ stats line), warned about at most once per 5 s, and the neutral action applied i
 (lockstep: the step still happens, so the loop does not stall). No command kills the plant.
 
 One plant per topic: until its first reset the node watches ``plant/state`` for other
-publishers (a subscription's matched events, no polling); another plant there (a second run,
-a node started by hand) is an error and the node exits with code 2. Limits: after the first
-reset it no longer watches (a plant that appears later sees this one and refuses); a plant
-killed moments before is still on the graph until its DDS lease expires, so a replacement
-started at once refuses too (``exclusive: false`` turns the check off).
+publishers (a subscription's matched events, and its matched count on a 0.1 s steady timer,
+since a match made before the node spins raises no event); another plant there (a second run, a
+node started by hand) is an error and the node exits with code 2, naming it. Limits: after the
+first reset it no longer watches (a plant that appears later sees this one and refuses itself,
+so the running one goes on); two plants started together both refuse; a plant killed moments
+before is on the graph until its DDS lease expires, so a replacement started at once refuses
+too (``exclusive: false`` turns the check off); a publisher that is not a plant (a test probe,
+a replay) counts as one.
 
 Parameters are declared, each with a description (``ros2 param describe``): the generic ones
 below and the plant's own (its registry entry's ``defaults`` and ``parameters``). Only ``rate``
@@ -48,9 +51,12 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock as RosClock
+from rclpy.clock import ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.task import Future
@@ -81,6 +87,9 @@ ADMISSIBLE_TOPIC = 'plant/admissible'
 ENCODINGS = {'sensor_msgs/msg/JointState': 'position', 'geometry_msgs/msg/WrenchStamped': 'wrench.force.x'}
 
 _BIG = 1 << 31
+#: s a plant that refused to run stays on the graph before it exits (so that a second plant
+#: started with it sees it and refuses too)
+REFUSED_LINGER_S = 2.0
 
 
 def GENERIC_PARAMETERS(default_plant: str) -> list:  # noqa: N802 - a table, built per default plant
@@ -177,6 +186,7 @@ class SimNode(Node):
         self.inadmissible = 0
         self.neutral_steps = 0
         self.exit_code = 0
+        self.refused = False
         self.done = Future()
 
         # Sim time: the current state's stamp (also as the 8 raw CDR bytes commands carry).
@@ -202,12 +212,17 @@ class SimNode(Node):
                                                     STREAM_QOS, raw=True)
         self.reset_srv = self.create_service(Trigger, RESET_SERVICE, self._on_reset)
         self.admissible_pub.publish(String(data=self.admissible_json()))
-        # one plant per topic: matched events of a watch on our own state topic until the first reset
-        self._watch = None
+        # one plant per topic until the first reset: the watch's matched events (a plant that
+        # appears later), and a steady 0.1 s look at its matched count (a match made before this
+        # node spun raises no event)
+        self._watch = self._watch_timer = None
+        self._suspected_ns = None
         if params['exclusive']:
             self._watch = self.create_subscription(
                 JointState, STATE_TOPIC, lambda buf: None, STREAM_QOS, raw=True,
                 event_callbacks=SubscriptionEventCallbacks(matched=self._on_state_publishers))
+            self._watch_timer = self.create_timer(0.1, self._check_exclusive,
+                                                  clock=RosClock(clock_type=ClockType.STEADY_TIME))
         self.latest = None          # real time: (stamp_ns, action list or None) of the newest command
         self.timer = None
         if self.mode == 'realtime':
@@ -259,23 +274,45 @@ class SimNode(Node):
 
     # -- one plant per topic ------------------------------------------------------------------
     def _on_state_publishers(self, info) -> None:
-        """A publisher matched (or left) our watch on plant/state: ours is one; any other is a
-        second plant, and mixing two plants' states would be learning from both."""
-        if self._watch is None or info.current_count <= 1 or self.done.done():
+        if info.current_count > 1:
+            self._check_exclusive()
+
+    def _check_exclusive(self) -> None:
+        """Ours is one publisher on plant/state; any other is a second plant, and mixing two
+        plants' states would be learning from both. Its name is reported once the graph knows it
+        (discovery names a node a little after its endpoints), or after 2 s without it."""
+        if self._watch is None or self.refused:
             return
+        now = time.monotonic_ns()
+        if self._suspected_ns is None:
+            # the watch's matched count, and the graph's count (either may see the other first)
+            if max(self._watch.get_publisher_count(), self.count_publishers(self.state_pub.topic_name)) <= 1:
+                return
+            self._suspected_ns = now
         topic = self.state_pub.topic_name
         own = self.get_fully_qualified_name()
-        others = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}"
-                         for i in self.get_publishers_info_by_topic(topic)} - {own})
-        who = ', '.join(others) if others else 'another node'
-        message = (f'another publisher on {topic} ({who}): a second plant on these topics would mix its '
-                   'states with this one; stop it, use another namespace or ROS_DOMAIN_ID '
-                   '(or set exclusive: false)')
+        infos = self.get_publishers_info_by_topic(topic)
+        others = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos} - {own})
+        unknown = [o for o in others if '_NODE_NAME_UNKNOWN_' in o]
+        if (unknown or not others) and now - self._suspected_ns < 2_000_000_000:
+            return
+        who = ', '.join(o for o in others if o not in unknown) or 'a node not yet named on the graph'
+        self._refuse(f'another publisher on {topic} ({who}): a second plant on these topics would mix its '
+                     'states with this one; stop it, use another namespace or ROS_DOMAIN_ID (or set exclusive: false)')
+
+    def _refuse(self, message: str) -> None:
+        """Exit with code 2, after staying on the graph for :data:`REFUSED_LINGER_S`: a plant
+        started at the same moment then sees this one too and refuses as well."""
         print(f'[{self.get_name()}] error: {message}', file=sys.stderr, flush=True)
         self.exit_code = 2
-        self.done.set_result(False)
+        self.refused = True
+        self._linger = self.create_timer(REFUSED_LINGER_S, lambda: self.done.done() or self.done.set_result(False),
+                                         clock=RosClock(clock_type=ClockType.STEADY_TIME))
 
     def _stop_watching(self) -> None:
+        if self._watch_timer is not None:
+            self.destroy_timer(self._watch_timer)
+            self._watch_timer = None
         if self._watch is not None:
             self.destroy_subscription(self._watch)
             self._watch = None
@@ -292,7 +329,10 @@ class SimNode(Node):
 
     # -- reset --------------------------------------------------------------------------------
     def _on_reset(self, request, response):
-        if self.done.done():  # refused to run: answer nothing the mixer could take for a state
+        if self._watch is not None and self._watch.get_publisher_count() > 1:
+            self._suspected_ns = 0  # no more waiting for the other's name: refuse now
+            self._check_exclusive()
+        if self.refused:  # refused to run: answer nothing the mixer could take for a state
             response.success, response.message = False, 'this plant refused to run (another plant on its topics)'
             return response
         self._stop_watching()
