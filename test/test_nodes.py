@@ -302,3 +302,70 @@ def test_realtime_plant_steps_on_its_timer(probe):
         cmd.publish(_cmd_joint(states[-1].header.stamp, [1.0, 0.0]))
         probe.settle(0.01)
     assert plant.steps - before > plant.neutral_steps - before
+
+
+# -- admissible commands and declared parameters (pure Python) -------------------------------------------
+def test_admissible_commands_match_what_each_model_step_accepts():
+    """command_problem says '' exactly for the rows the model's step accepts (every 0/1 row of the
+    queueing plants, a few forces of the cartpole), so the plant rejects before step would raise."""
+    import itertools
+
+    from improper_mixer import plants
+    for scenario in ('queues-lqf', 'path-graph', 'cartpole-symmetric'):
+        sc = scenarios.load_scenario(scenario)
+        model = scenarios.build_plant(sc.plant)
+        desc = plants.admissible_commands(model)
+        n = model.action_dim
+        rows = [list(r) for r in itertools.product([0.0, 1.0, 2.0, -1.0, 0.5], repeat=n)] if n > 1 else \
+            [[0.0], [3.5], [-1e6], [float('nan')], [float('inf')]]
+        for row in rows:
+            model.reset(np.zeros((1, model.start_noise_dim)), episodes=np.array([0]))
+            try:
+                model.step(np.array([row]), np.full((1, model.step_noise_dim), 0.5))
+                ok = True
+            except ValueError:
+                ok = False
+            assert (plants.command_problem(desc, row) == '') == ok, (scenario, row, plants.command_problem(desc, row))
+        assert plants.command_problem(desc, [0.0] * (n + 1)).startswith(f'{n + 1} entries')
+    two = plants.admissible_commands(scenarios.build_plant(scenarios.load_scenario('queues-lqf').plant))
+    assert plants.command_problem(two, [1.0, 1.0]) == 'entries [0, 1] are non-zero together (at most one of [0, 1] may be)'
+
+
+def test_parameter_entries_coerce_widen_and_refuse_naming_the_parameter():
+    e = nc.ParameterEntry('rate', 50.0, 'r', range=(0.0, math.inf))
+    assert nc.coerce_parameter(e, 100) == 100.0 and isinstance(nc.coerce_parameter(e, 100), float)
+    with pytest.raises(ValueError, match=r"parameter 'rate' must be a number, got 'fast'"):
+        nc.coerce_parameter(e, 'fast')
+    with pytest.raises(ValueError, match=r"parameter 'rate' must lie in \[0.0, inf\], got -1.0"):
+        nc.coerce_parameter(e, -1)
+    b = nc.ParameterEntry('buffer', 500, 'b')
+    assert nc.coerce_parameter(b, 7.0) == 7
+    with pytest.raises(ValueError, match=r"parameter 'buffer' must be an integer, got 7.5"):
+        nc.coerce_parameter(b, 7.5)
+    r = nc.ParameterEntry('arrival_rates', [0.49, 0.49], 'a')
+    assert r.type == 'double_array' and nc.coerce_parameter(r, [1, 0]) == [1.0, 0.0]
+    with pytest.raises(ValueError, match='must be a list of numbers'):
+        nc.coerce_parameter(r, ['a'])
+    s = nc.ParameterEntry('set', None, 's', type='integer_array')
+    assert nc.coerce_parameter(s, []) is None and nc.coerce_parameter(s, (1, 3)) == [1, 3]
+    with pytest.raises(ValueError, match='cannot tell the ROS type'):
+        nc.ParameterEntry('x', None, 'x')
+
+
+def test_every_registered_node_parameter_has_a_description_and_a_type():
+    from improper_mixer import plants
+    for spec in plants.registered_plants().values():
+        if not spec.executable:
+            continue
+        owners = [(spec.name, spec.defaults, spec.parameters)] + [(k.kind, k.defaults, k.parameters)
+                                                                  for k in spec.controllers if k.executable]
+        for owner, defaults, infos in owners:
+            for e in nc.entries_from_spec(defaults, infos, owner):
+                assert e.description and e.type in plants.PARAMETER_TYPES, (owner, e.name)
+                assert e.name in infos, f'{owner}.{e.name} has no NodeParameter (description)'
+
+
+def test_controllers_have_readable_reprs():
+    for scenario in scenarios.SCENARIOS:
+        for c in scenarios.load_scenario(scenario).build_controllers():
+            assert ' object at 0x' not in repr(c) and c.name in repr(c), repr(c)
