@@ -172,6 +172,7 @@ class SimNode(Node):
         self.neutral = [float(x) for x in np.asarray(self.plant.neutral_action, dtype=np.float64).ravel()]
         self.action_dim = int(self.plant.action_dim)
         self.admissible = plants.admissible_commands(self.plant)
+        self._admissible_seen = set()   # rows found admissible (a row's verdict never changes)
         if self.mode == 'realtime':  # the settable ones: applied by _on_parameters_set
             for name in ('rate', 'stale_ticks'):
                 descriptor = self.describe_parameter(name)
@@ -358,10 +359,14 @@ class SimNode(Node):
             self.ignored += 1
             return
         if action is not None:
-            problem = plants.command_problem(self.admissible, action)
-            if problem:
-                self._reject_inadmissible(action, problem)
-                action = None
+            key = tuple(action)
+            if key not in self._admissible_seen:  # the queues' few 0/1 rows are checked once each
+                problem = plants.command_problem(self.admissible, action)
+                if problem:
+                    self._reject_inadmissible(action, problem)
+                    action = None
+                elif len(self._admissible_seen) < 4096:
+                    self._admissible_seen.add(key)
         elif not empty:  # empty: the mixer's safe command, a default message (no service, no force)
             self._reject()
         if not lockstep:
