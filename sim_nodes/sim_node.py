@@ -25,8 +25,7 @@ stats line), warned about at most once per 5 s, and the neutral action applied i
 (lockstep: the step still happens, so the loop does not stall). No command kills the plant.
 
 One plant per topic: until its first reset the node watches ``plant/state`` for other
-publishers (a subscription's matched events, and its matched count on a 0.1 s steady timer,
-since a match made before the node spins raises no event); another plant there (a second run, a
+publishers (the graph's count, on a 0.1 s steady timer, and at the first reset); another plant there (a second run, a
 node started by hand) is an error and the node exits with code 2, naming it. Limits: after the
 first reset it no longer watches (a plant that appears later sees this one and refuses itself,
 so the running one goes on); two plants started together both refuse; a plant killed moments
@@ -57,7 +56,6 @@ import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
-from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
@@ -213,17 +211,13 @@ class SimNode(Node):
                                                     STREAM_QOS, raw=True)
         self.reset_srv = self.create_service(Trigger, RESET_SERVICE, self._on_reset)
         self.admissible_pub.publish(String(data=self.admissible_json()))
-        # one plant per topic until the first reset: the watch's matched events (a plant that
-        # appears later), and a steady 0.1 s look at its matched count (a match made before this
-        # node spun raises no event)
-        self._watch = self._watch_timer = None
+        # one plant per topic until the first reset: the graph's publishers of plant/state, looked
+        # at on a 0.1 s steady timer (a watch subscription with matched events is not used: the
+        # EventsExecutor can hold an event of it after it is destroyed, and then crashes on it)
+        self._watching = bool(params['exclusive'])
         self._suspected_ns = None
-        if params['exclusive']:
-            self._watch = self.create_subscription(
-                JointState, STATE_TOPIC, lambda buf: None, STREAM_QOS, raw=True,
-                event_callbacks=SubscriptionEventCallbacks(matched=self._on_state_publishers))
-            self._watch_timer = self.create_timer(0.1, self._check_exclusive,
-                                                  clock=RosClock(clock_type=ClockType.STEADY_TIME))
+        self._watch_timer = self.create_timer(0.1, self._check_exclusive,
+                                              clock=RosClock(clock_type=ClockType.STEADY_TIME))
         self.latest = None          # real time: (stamp_ns, action list or None) of the newest command
         self.timer = None
         if self.mode == 'realtime':
@@ -274,20 +268,15 @@ class SimNode(Node):
                 self.get_logger().info(f'stale_ticks set to {self.stale_ticks}')
 
     # -- one plant per topic ------------------------------------------------------------------
-    def _on_state_publishers(self, info) -> None:
-        if info.current_count > 1:
-            self._check_exclusive()
-
     def _check_exclusive(self) -> None:
         """Ours is one publisher on plant/state; any other is a second plant, and mixing two
         plants' states would be learning from both. Its name is reported once the graph knows it
         (discovery names a node a little after its endpoints), or after 2 s without it."""
-        if self._watch is None or self.refused:
+        if not self._watching or self.refused:
             return
         now = time.monotonic_ns()
         if self._suspected_ns is None:
-            # the watch's matched count, and the graph's count (either may see the other first)
-            if max(self._watch.get_publisher_count(), self.count_publishers(self.state_pub.topic_name)) <= 1:
+            if self.count_publishers(self.state_pub.topic_name) <= 1:
                 return
             self._suspected_ns = now
         topic = self.state_pub.topic_name
@@ -311,12 +300,7 @@ class SimNode(Node):
                                          clock=RosClock(clock_type=ClockType.STEADY_TIME))
 
     def _stop_watching(self) -> None:
-        if self._watch_timer is not None:
-            self.destroy_timer(self._watch_timer)
-            self._watch_timer = None
-        if self._watch is not None:
-            self.destroy_subscription(self._watch)
-            self._watch = None
+        self._watching = False  # the timer stays (destroying it from a callback is not safe here) but idles
 
     # -- time and publishing -------------------------------------------------------------------
     def _advance(self) -> None:
@@ -330,7 +314,7 @@ class SimNode(Node):
 
     # -- reset --------------------------------------------------------------------------------
     def _on_reset(self, request, response):
-        if self._watch is not None and self._watch.get_publisher_count() > 1:
+        if self._watching and self.count_publishers(self.state_pub.topic_name) > 1:
             self._suspected_ns = 0  # no more waiting for the other's name: refuse now
             self._check_exclusive()
         if self.refused:  # refused to run: answer nothing the mixer could take for a state

@@ -7,7 +7,6 @@ through a real parameter client (the ``/<node>/describe_parameters``, ``get_para
 """
 from __future__ import annotations
 
-import itertools
 import json
 import os
 import signal
@@ -123,19 +122,6 @@ class Probe:
         self.ctx.try_shutdown()
         self.thread.join(5.0)
         self.node.destroy_node()
-
-
-_DOMAINS = itertools.count()
-
-
-@pytest.fixture
-def ros_domain(monkeypatch):
-    """A ROS_DOMAIN_ID of this test's own, in 101..230: Fast DDS's localhost discovery finds the
-    first few participants of a domain only, so a domain that another suite on this machine uses
-    at the same time (conftest.fresh_domain hands out 1..100) can leave two of our nodes unseen."""
-    domain = 101 + (os.getpid() * 7 + next(_DOMAINS)) % 130
-    monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
-    return domain
 
 
 @pytest.fixture
@@ -322,7 +308,8 @@ def test_a_second_plant_on_the_topics_refuses_to_start(probe, start):
     probe.wait_for(lambda: states, 20, 'the first plant')
     second = start('queue_sim', '--params-file', str(CONFIG / 'queues-equal.yaml'), '-r', f'__ns:={NS}',
                    '-r', '__node:=plant2')
-    assert second.wait() == 2, second.output
+    rc = second.wait()
+    assert rc == 2, second.output
     lines = [line for line in _error_lines(second.output) if 'error' in line]
     assert len(lines) == 1 and f'another publisher on {NS}/plant/state ({NS}/plant)' in lines[0], second.output
     assert 'Traceback' not in second.output
