@@ -37,13 +37,17 @@ recorder node runs in-process too when it is importable), which is what bench/ro
 from __future__ import annotations
 
 import argparse
+import ctypes
 import datetime
+import fcntl
 import json
+import math
 import os
 import pathlib
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import traceback
 
@@ -58,6 +62,16 @@ DEFAULT_ITERATIONS = 20
 GRAPH_TIMEOUT = 60.0     # s for the plant, controllers (and recorder) to appear on the graph
 STOP_GRACE = 10.0        # s between SIGINT and SIGTERM (Fast DDS takes ~2 s to tear down)
 TERM_GRACE = 5.0         # s between SIGTERM and SIGKILL
+#: Domains an isolated run picks from (the test fixtures use 1..100; 232 is the highest domain whose
+#: Fast DDS ports fit in 16 bits).
+AUTO_DOMAINS = range(101, 233)
+#: Where a run holds the lock of its domain (one file per domain; flock, released at its exit).
+DOMAIN_LOCK_DIR = pathlib.Path(tempfile.gettempdir()) / 'improper_mixer-domains'
+INT32_MAX = (1 << 31) - 1
+
+
+class UsageError(ValueError):
+    """A bad command line, file or environment: one line, exit code 2, before any node starts."""
 
 
 # -- planning ------------------------------------------------------------------------------------
@@ -85,6 +99,7 @@ def build_plan(sc: scenarios.Scenario, args, result_path: str, bag_dir: str | No
     plus the recorder first when recording: recorder, plant, controllers, mixer."""
     names = ['plant', 'mixer', 'recorder', *sc.controller_names]
     sets = parse_set(args.set, nodes=[*names, 'all'])
+    scenarios.check_overrides(sc, sets)
     shared = {}
     if args.seed is not None:
         shared['seed'] = int(args.seed)
@@ -172,12 +187,318 @@ def summarize(sc: scenarios.Scenario, mixer_result: dict, settings: dict) -> dic
     return out
 
 
+def node_error_line(log: pathlib.Path) -> str:
+    """The error line a node printed when it refused its configuration (its last ``error:`` line)."""
+    try:
+        lines = log.read_text(errors='replace').splitlines()
+    except OSError:
+        return '(no log)'
+    for line in reversed(lines):
+        if 'error: ' in line and not line.startswith('$ '):
+            return line.split('error: ', 1)[1].strip()
+    return lines[-1].strip() if lines else '(empty log)'
+
+
 def _tail(path: pathlib.Path, lines: int = 30) -> str:
     try:
         text = path.read_text(errors='replace').splitlines()
     except OSError:
         return '(no log)'
     return '\n'.join(text[-lines:])
+
+
+# -- checks before anything starts ---------------------------------------------------------------
+def check_writable_dir(path: pathlib.Path, what: str) -> pathlib.Path:
+    """Create directory ``path`` (and its parents) and prove it writable with a temporary file.
+
+    A user's ``--out`` on a read-only file system, under a file, or where a file of that name
+    exists is a one-line :class:`UsageError`, before any node starts (not a traceback at the
+    first write, or a node failing at its first update).
+    """
+    path = pathlib.Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix='.write-test-'):
+            pass
+    except FileExistsError:
+        raise UsageError(f'{what} {path} exists and is not a directory') from None
+    except OSError as exc:
+        raise UsageError(f'{what} {path} is not a writable directory ({exc.strerror or exc})') from None
+    return path
+
+
+def check_new_dir(path: pathlib.Path, what: str) -> None:
+    """``path`` is a directory the run may create (a bag): its parent is writable, and it is not a file."""
+    path = pathlib.Path(path)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f'{what} {path} exists and is not a directory')
+    check_writable_dir(path.parent, f'the parent of {what}')
+
+
+def check_file_target(path: str, what: str) -> None:
+    """``path`` is a file the run may write (checkpoint, result): not a directory, parent writable."""
+    target = pathlib.Path(path)
+    if target.is_dir():
+        raise UsageError(f'{what} {target} is a directory, not a file')
+    check_writable_dir(target.parent, f'the directory of {what}')
+
+
+def env_domain_id(env) -> int | None:
+    """``ROS_DOMAIN_ID`` of ``env`` as an int (None when unset or empty); UsageError if malformed."""
+    text = env.get('ROS_DOMAIN_ID', '').strip()
+    if not text:
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 232:
+        raise UsageError(f'ROS_DOMAIN_ID={text!r} is not a domain (an integer in 0..232); fix or unset it, '
+                         'or pass --domain-id')
+    return value
+
+
+def domain_in_use(domain: int) -> bool:
+    """Whether a DDS participant of ``domain`` is on this machine: a bound UDP port of the domain's range.
+
+    Fast DDS (RTPS) ports are 7400 + 250 * domain + offsets below 250 (discovery 0/10, user
+    data 1/11, plus 2 per participant), so a port of that range in /proc/net/udp{,6} is a
+    participant of that domain -- a graph started by hand or by another tool, which the lock
+    files of :func:`claim_domain` would not see.
+    """
+    lo, hi = 7400 + 250 * domain, 7400 + 250 * (domain + 1)
+    for table in ('/proc/net/udp', '/proc/net/udp6'):
+        try:
+            lines = pathlib.Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            try:
+                port = int(line.split()[1].rsplit(':', 1)[1], 16)
+            except (IndexError, ValueError):
+                continue
+            if lo <= port < hi:
+                return True
+    return False
+
+
+def claim_domain(domain: int):
+    """The open, exclusively locked lock file of ``domain`` (None if another run holds it).
+
+    The lock lives as long as the file stays open (this process); a killed run releases it.
+    """
+    DOMAIN_LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    f = open(DOMAIN_LOCK_DIR / f'{domain}.lock', 'a+')
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        return None
+    f.seek(0)
+    f.truncate()
+    f.write(f'{os.getpid()}\n')
+    f.flush()
+    return f
+
+
+def pick_free_domain(candidates=AUTO_DOMAINS):
+    """(domain, lock file) of the first candidate no other run holds and no participant uses.
+
+    Candidates are tried from an offset given by this process id, so that runs started at the
+    same moment try different domains first; the lock settles any tie.
+    """
+    candidates = list(candidates)
+    start = os.getpid() % len(candidates)
+    for d in candidates[start:] + candidates[:start]:
+        try:
+            lock = claim_domain(d)
+        except OSError as exc:
+            raise UsageError(f'cannot create the domain lock directory {DOMAIN_LOCK_DIR}: {exc.strerror}') from None
+        if lock is None:
+            continue
+        if domain_in_use(d):
+            lock.close()
+            continue
+        return d, lock
+    raise UsageError(f'no free ROS domain in {candidates[0]}..{candidates[-1]} (every one is locked by another '
+                     'run or has participants); pass --domain-id to share one')
+
+
+def meminfo_available() -> int | None:
+    """MemAvailable of /proc/meminfo in bytes (None where there is no such file)."""
+    try:
+        for line in pathlib.Path('/proc/meminfo').read_text().splitlines():
+            if line.startswith('MemAvailable:'):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def check_memory(need_bytes: float, what: str, hint: str) -> None:
+    """UsageError when ``need_bytes`` (an estimate) exceed what /proc/meminfo says is available."""
+    have = meminfo_available()
+    if have is not None and need_bytes > have:
+        raise UsageError(f'{what} needs about {need_bytes / 2**30:.1f} GiB, more than the '
+                         f'{have / 2**30:.1f} GiB this machine has available (/proc/meminfo); {hint}')
+
+
+def run_memory_estimate(sc, plan) -> float:
+    """Bytes the biggest buffers of a run take: the plant's noise block of one episode and the
+    mixer's record of one update's episodes (rewards, selections; a few doubles per tick)."""
+    from .plant import noise_stride
+    mixer = {**sc.mixer, **plan.node('mixer').params}
+    lt = int(mixer['episode_length'])
+    try:
+        plant = sc.build_plant()
+        stride = noise_stride(plant, lt)
+    except Exception:  # noqa: BLE001 - the plant node reports a bad model
+        stride = lt
+    try:
+        per_update = max(1, int(scenarios.learner_from_params(len(sc.controllers), mixer).episodes_per_update))
+    except Exception:  # noqa: BLE001 - the mixer reports bad learner settings
+        per_update = 1
+    return 8.0 * (2 * stride + 4 * lt * per_update)
+
+
+def strict_json(data) -> str:
+    """``data`` as strict JSON (no NaN/Infinity); ValueError naming the first non-finite entry."""
+    def walk(x, where):
+        if isinstance(x, float) and not math.isfinite(x):
+            raise ValueError(f'{where or "the result"} is {x} (non-finite)')
+        if isinstance(x, dict):
+            for k, v in x.items():
+                walk(v, f'{where}.{k}' if where else str(k))
+        elif isinstance(x, (list, tuple)):
+            for i, v in enumerate(x):
+                walk(v, f'{where}[{i}]')
+    walk(data, '')
+    return json.dumps(data, indent=1, allow_nan=False) + '\n'
+
+
+def finite_or_none(x):
+    """``x`` with every non-finite float replaced by None (what a strict JSON file can hold)."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [finite_or_none(v) for v in x]
+    return x
+
+
+def result_from_checkpoint(sc, plan, path: pathlib.Path) -> dict | None:
+    """What the mixer had learned at its last checkpoint, in the mixer's result layout (None if
+    there is no readable checkpoint): the run's result when the mixer was killed."""
+    try:
+        state = json.loads(path.read_text())
+        mixer = {**sc.mixer, **plan.node('mixer').params}
+        learner = scenarios.learner_from_params(len(sc.controllers), mixer)
+        learner.load_state_dict(state['learner'])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return {'controllers': list(state.get('controllers') or sc.controller_names),
+            'theta_history': [list(map(float, t)) for t in learner.theta_history()],
+            'probability_history': [list(map(float, q)) for q in learner.probability_history()],
+            'final_probabilities': [float(q) for q in learner.probabilities],
+            'mean_returns': [float(r.mean_return) for r in learner.history],
+            'iterations': int(learner.iteration), 'ticks': int(state.get('ticks', 0)),
+            'episodes': int(state.get('episodes', 0)), 'seed': mixer.get('seed'),
+            'estimator': mixer.get('estimator'), 'from_checkpoint': str(path)}
+
+
+# -- children that die with the run --------------------------------------------------------------
+PR_SET_PDEATHSIG = 1
+_libc = None
+
+
+def die_with_parent(parent_pid: int):
+    """A Popen ``preexec_fn``: the child gets SIGTERM when its parent dies (prctl
+    PR_SET_PDEATHSIG), so that a SIGKILLed orchestrator leaves no node running (a node stops
+    cleanly on SIGTERM; the :class:`Watchdog` kills one that does not)."""
+    def preexec():
+        if _libc is not None:
+            _libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        if os.getppid() != parent_pid:  # the parent died before prctl took effect
+            os.kill(os.getpid(), signal.SIGTERM)
+    return preexec
+
+
+try:
+    _libc = ctypes.CDLL(None, use_errno=True)
+except OSError:  # pragma: no cover - no libc (not Linux)
+    _libc = None
+
+# The watchdog process: reads the pids of the run's nodes on stdin, one a line, and holds a pidfd
+# of each; end of input without the line "done" means the run died (SIGKILL): then it sends
+# SIGTERM to every node still alive, waits TERM_GRACE + STOP_GRACE for them (pidfds: no polling,
+# no pid reuse) and SIGKILLs the rest. Children of the nodes share their session and are killed
+# with them (os.killpg by the node's pid, which is its process group).
+WATCHDOG = r"""
+import os, select, signal, sys
+fds, done = {}, False
+for line in sys.stdin:
+    line = line.strip()
+    if line == 'done':
+        done = True
+        break
+    try:
+        fds[int(line)] = os.pidfd_open(int(line))
+    except (ValueError, OSError):
+        pass
+if done:
+    sys.exit(0)
+def alive(pid):
+    try:
+        signal.pidfd_send_signal(fds[pid], 0)
+        return True
+    except OSError:
+        return False
+for sig, grace in ((signal.SIGTERM, float(sys.argv[1])), (signal.SIGKILL, 5.0)):
+    live = [p for p in fds if alive(p)]
+    for p in live:
+        try:
+            os.killpg(p, sig)
+        except OSError:
+            signal.pidfd_send_signal(fds[p], sig)
+    pending = {fds[p] for p in live}
+    while pending:
+        ready, _, _ = select.select(list(pending), [], [], grace)
+        if not ready:
+            break
+        pending -= set(ready)
+    if not pending:
+        break
+"""
+
+
+class Watchdog:
+    """The orchestrator's watchdog (:data:`WATCHDOG`): ends the nodes if the orchestrator dies."""
+
+    def __init__(self, env):
+        self.proc = subprocess.Popen([sys.executable, '-c', WATCHDOG, str(STOP_GRACE)], stdin=subprocess.PIPE,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, text=True,
+                                     start_new_session=True, env=env)
+
+    def watch(self, pid: int) -> None:
+        try:
+            self.proc.stdin.write(f'{pid}\n')
+            self.proc.stdin.flush()
+        except (BrokenPipeError, ValueError, OSError):
+            pass
+
+    def close(self) -> None:
+        """Every node is stopped: let the watchdog exit."""
+        try:
+            self.proc.stdin.write('done\n')
+            self.proc.stdin.close()
+        except (BrokenPipeError, ValueError, OSError):
+            pass
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
 
 
 # -- the processes layout ------------------------------------------------------------------------
@@ -188,7 +509,9 @@ class _Stop(Exception):
 class ProcessGraph:
     """Starts, watches and stops the graph's processes (by PID / process group only)."""
 
-    def __init__(self, sc, plan: GraphPlan, namespace, out: pathlib.Path, env, timeout: float, quiet: bool = False):
+    def __init__(self, sc, plan: GraphPlan, namespace, out: pathlib.Path, env, timeout: float, quiet: bool = False,
+                 watchdog: Watchdog | None = None):
+        self.watchdog = watchdog
         self.sc = sc
         self.plan = plan
         self.nodes = list(plan)
@@ -204,6 +527,7 @@ class ProcessGraph:
         self.overrides_file = None
         self.interrupted = False
         self.failures: list = []   # (node, reason)
+        self.config_errors: list = []  # (node, its error line): a node refused its parameters
         self.t0 = time.monotonic()
 
     def say(self, text):
@@ -224,13 +548,18 @@ class ProcessGraph:
         log.flush()
         self.files[spec.name] = log
         self.procs[spec.name] = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT,
-                                                 stdin=subprocess.DEVNULL, start_new_session=True)
+                                                 stdin=subprocess.DEVNULL, start_new_session=True,
+                                                 preexec_fn=die_with_parent(os.getpid()))
+        if self.watchdog is not None:
+            self.watchdog.watch(self.procs[spec.name].pid)
 
     def _check_alive(self, names):
         for n in names:
             rc = self.procs[n].poll()
             if rc is not None:
                 self.failures.append((n, f'exited with code {rc} before the run finished'))
+                if rc == 2:  # the nodes' configuration errors (ros_util.fail): one line in the log
+                    self.config_errors.append((n, node_error_line(self.logs / f'{n}.log')))
                 return False
         return True
 
@@ -470,50 +799,132 @@ def run_single(sc, plan, namespace, out: pathlib.Path, env, timeout: float, quie
 
 
 # -- CLI -----------------------------------------------------------------------------------------
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a bad command line in one line (no usage block), exit code 2."""
+
+    def error(self, message):
+        self.exit(2, f'{self.prog}: error: {message} (see --help)\n')
+
+
+def positive_int(text) -> int:
+    """An integer in 1..2**31-1 (what the nodes' int parameters and the buffers can take)."""
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f'not an integer: {text!r}') from None
+    if not 1 <= value <= INT32_MAX:
+        raise argparse.ArgumentTypeError(f'must be in 1..{INT32_MAX}, got {value}')
+    return value
+
+
+def seed_int(text) -> int:
+    """A seed: an integer in 0..2**31-1 (numpy's SeedSequence takes no negative seed)."""
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f'not an integer: {text!r}') from None
+    if not 0 <= value <= INT32_MAX:
+        raise argparse.ArgumentTypeError(f'must be in 0..{INT32_MAX}, got {value}')
+    return value
+
+
+def positive_float(text) -> float:
+    """A finite number > 0 (a learning rate: inf or nan would only diverge)."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f'not a number: {text!r}') from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f'must be a finite number > 0, got {text}')
+    return value
+
+
+def nonnegative_float(text) -> float:
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f'not a number: {text!r}') from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f'must be a finite number >= 0, got {text}')
+    return value
+
+
+def domain_int(text) -> int:
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f'not an integer: {text!r}') from None
+    if not 0 <= value <= 232:
+        raise argparse.ArgumentTypeError(f'must be in 0..232, got {value}')
+    return value
+
+
 def _parser():
-    ap = argparse.ArgumentParser(prog='improper-mixer-run', description=__doc__.split('\n\n')[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = _Parser(prog='improper-mixer-run', description=__doc__.split('\n\n')[0],
+                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('scenario', help=f'one of {", ".join(scenarios.SCENARIOS)} (or a scenario .yaml)')
-    ap.add_argument('--iterations', type=int, default=DEFAULT_ITERATIONS,
+    ap.add_argument('--iterations', type=positive_int, default=DEFAULT_ITERATIONS,
                     help=f'gradient updates before the mixer stops (default {DEFAULT_ITERATIONS})')
-    ap.add_argument('--seed', type=int, help="the run's seed (all nodes; default: the scenario's)")
+    ap.add_argument('--seed', type=seed_int, help="the run's seed (all nodes; default: the scenario's)")
     ap.add_argument('--out', help='output directory (default results/<scenario>)')
     bag = ap.add_mutually_exclusive_group()
     bag.add_argument('--bag', help='bag directory (default bags/<scenario>-<UTC time>/)')
     bag.add_argument('--no-bag', action='store_true', help='do not record')
     ap.add_argument('--estimator', choices=ROLLOUT_ESTIMATORS)
-    ap.add_argument('--learning-rate', type=float)
-    ap.add_argument('--episodes', type=int, help='episodes per update (score estimator)')
-    ap.add_argument('--runs', type=int, help='GradEst runs per update (paper estimator)')
-    ap.add_argument('--rollouts', type=int, help='GradEst rollouts per run (paper estimator)')
-    ap.add_argument('--episode-length', type=int, help='ticks per episode (plant and mixer)')
+    ap.add_argument('--learning-rate', type=positive_float)
+    ap.add_argument('--episodes', type=positive_int, help='episodes per update (score estimator)')
+    ap.add_argument('--runs', type=positive_int, help='GradEst runs per update (paper estimator)')
+    ap.add_argument('--rollouts', type=positive_int, help='GradEst rollouts per run (paper estimator)')
+    ap.add_argument('--episode-length', type=positive_int, help='ticks per episode (plant and mixer)')
     ap.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',
                     help='override a node parameter (YAML value; NODE may be "all"); repeatable')
     ap.add_argument('--layout', choices=('processes', 'single'), default='processes')
-    ap.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID for the graph (default: the environment\'s)')
-    ap.add_argument('--timeout', type=float, default=0.0, help='fail after this many seconds (0: none)')
+    ap.add_argument('--domain-id', type=domain_int,
+                    help='share this ROS_DOMAIN_ID (default: a free domain of the run\'s own, printed)')
+    ap.add_argument('--timeout', type=nonnegative_float, default=0.0, help='fail after this many seconds (0: none)')
     ap.add_argument('--quiet', action='store_true', help='print only the final probabilities')
     ap.add_argument('--no-evaluate', dest='evaluate', action='store_false',
                     help="skip the offline evaluation of the learned mixture (falls table, delays, values)")
     return ap
 
 
+def prepare(args):
+    """Everything that can go wrong before a node starts, checked: the scenario, the plan, the
+    paths, the environment and the memory. Returns ``(scenario, plan, out, bag_dir, checkpoint)``;
+    raises :class:`UsageError` / ValueError with one line."""
+    sc = scenarios.load_scenario(args.scenario)
+    env_domain_id(os.environ)
+    out = pathlib.Path(args.out or pathlib.Path('results') / sc.name).resolve()
+    check_writable_dir(out, '--out')
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime('%Y%m%dT%H%M%SZ')
+    bag_dir = None if args.no_bag else str(pathlib.Path(args.bag or pathlib.Path('bags') / f'{sc.name}-{stamp}').resolve())
+    if bag_dir:
+        check_new_dir(pathlib.Path(bag_dir), '--bag')
+        if pathlib.Path(bag_dir) == out or out.is_relative_to(pathlib.Path(bag_dir)):
+            raise UsageError(f'--bag {bag_dir} must not hold --out {out}')
+    plan = build_plan(sc, args, str(out / 'mixer_result.json'), bag_dir)
+    mixer = plan.node('mixer')
+    checkpoint = {**sc.mixer, **mixer.params}.get('checkpoint_path') or ''
+    if not checkpoint:  # a killed mixer's learning is kept: result.json is written from it
+        checkpoint = str(out / 'checkpoint.json')
+        mixer.params['checkpoint_path'] = checkpoint
+    check_file_target(checkpoint, 'checkpoint_path')
+    result_path = mixer.params.get('result_path')
+    if result_path:
+        check_file_target(result_path, 'result_path')
+    check_memory(run_memory_estimate(sc, plan), 'one episode of this run',
+                 'use a shorter --episode-length or fewer episodes per update')
+    return sc, plan, out, bag_dir, pathlib.Path(checkpoint)
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
-        sc = scenarios.load_scenario(args.scenario)
-        if args.iterations < 1:
-            raise ValueError(f'--iterations must be >= 1, got {args.iterations}')
-        if args.domain_id is not None and not (0 <= args.domain_id <= 232):
-            raise ValueError(f'--domain-id must be in 0..232, got {args.domain_id}')
-        out = pathlib.Path(args.out or pathlib.Path('results') / sc.name).resolve()
-        stamp = datetime.datetime.now(datetime.timezone.utc).strftime('%Y%m%dT%H%M%SZ')
-        bag_dir = None if args.no_bag else str(pathlib.Path(args.bag or pathlib.Path('bags') / f'{sc.name}-{stamp}').resolve())
-        mixer_result_path = out / 'mixer_result.json'
-        plan = build_plan(sc, args, str(mixer_result_path), bag_dir)
+        sc, plan, out, bag_dir, checkpoint = prepare(args)
     except ValueError as exc:
         print(f'improper-mixer-run: error: {exc}', file=sys.stderr)
         return 2
+    mixer_result_path = out / 'mixer_result.json'
     if bag_dir and args.layout == 'processes':
         import importlib.util
         if importlib.util.find_spec('improper_mixer.bag.recorder') is None:
@@ -521,25 +932,54 @@ def main(argv=None) -> int:
                   'running without a bag', flush=True)
             plan.nodes = [s for s in plan if s.role != 'recorder']
             bag_dir = None
-    out.mkdir(parents=True, exist_ok=True)
-    if mixer_result_path.exists():
-        mixer_result_path.unlink()
+    for stale in (mixer_result_path, checkpoint):
+        if stale.exists() and not {**sc.mixer, **plan.node('mixer').params}.get('resume'):
+            stale.unlink()
     env = dict(os.environ)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    if args.domain_id is not None:
-        env['ROS_DOMAIN_ID'] = str(args.domain_id)
+    domain_lock = None
+    try:
+        if args.domain_id is not None:
+            env['ROS_DOMAIN_ID'] = str(args.domain_id)
+            note = f'sharing ROS_DOMAIN_ID={args.domain_id} as --domain-id asks: any other graph in it cross-talks'
+        else:
+            domain, domain_lock = pick_free_domain()
+            env['ROS_DOMAIN_ID'] = str(domain)
+            note = (f'isolated: ROS_DOMAIN_ID={domain}, a free domain of its own (ROS_DOMAIN_ID={domain} '
+                    'ros2 topic list to look in; --domain-id N to share one)')
+    except ValueError as exc:
+        print(f'improper-mixer-run: error: {exc}', file=sys.stderr)
+        return 2
+    if not args.quiet:
+        print(f'[improper-mixer-run] {note}', flush=True)
+    try:
+        return _run(args, sc, plan, out, bag_dir, checkpoint, env)
+    finally:
+        if domain_lock is not None:
+            domain_lock.close()
+
+
+def _run(args, sc, plan, out, bag_dir, checkpoint, env) -> int:
+    mixer_result_path = out / 'mixer_result.json'
     namespace = namespace_of(sc.name)
     settings = {'layout': args.layout, 'namespace': namespace, 'bag': bag_dir,
-                'domain_id': env.get('ROS_DOMAIN_ID'), 'nodes': {s.name: s.params for s in plan},
-                'scenario_file': str(sc.path)}
+                'domain_id': env.get('ROS_DOMAIN_ID'), 'domain_shared': args.domain_id is not None,
+                'nodes': {s.name: s.params for s in plan}, 'scenario_file': str(sc.path),
+                'checkpoint': str(checkpoint)}
     t0 = time.monotonic()
+    config_errors = []
     if args.layout == 'single':
         rc, mixer_result, failures = run_single(sc, plan, namespace, out, env, args.timeout, args.quiet)
         logs = None
     else:
-        graph = ProcessGraph(sc, plan, namespace, out, env, args.timeout, args.quiet)
-        mixer_rc = graph.run()
+        watchdog = Watchdog(env)
+        try:
+            graph = ProcessGraph(sc, plan, namespace, out, env, args.timeout, args.quiet, watchdog=watchdog)
+            mixer_rc = graph.run()
+        finally:
+            watchdog.close()
         failures = graph.failures
+        config_errors = graph.config_errors
         logs = graph.logs
         mixer_result = None
         if mixer_result_path.exists():
@@ -548,8 +988,18 @@ def main(argv=None) -> int:
             except (OSError, ValueError) as exc:
                 failures.append(('mixer', f'unreadable result {mixer_result_path}: {exc}'))
         elif mixer_rc is not None:
-            failures.append(('mixer', f'wrote no result at {mixer_result_path}'))
+            mixer_result = result_from_checkpoint(sc, plan, checkpoint)
+            if mixer_result is not None:
+                failures.append(('mixer', f'wrote no result at {mixer_result_path}; result.json holds what it had '
+                                          f'learned at its last checkpoint {checkpoint} '
+                                          f'({mixer_result["iterations"]} updates)'))
+            else:
+                failures.append(('mixer', f'wrote no result at {mixer_result_path}' +
+                                 (f' (its last checkpoint: {checkpoint})' if checkpoint.exists() else
+                                  ' and no checkpoint')))
         rc = 130 if graph.interrupted else (1 if failures or mixer_rc not in (0,) else 0)
+        if config_errors and not graph.interrupted:
+            rc = 2
         settings['exit_codes'] = {n: p.returncode for n, p in graph.procs.items()}
     settings['wall_time_s'] = time.monotonic() - t0
     if mixer_result is not None:
@@ -567,13 +1017,33 @@ def main(argv=None) -> int:
                     episode_length=int(mixer_params['episode_length']), gamma=float(mixer_params['gamma']))
             except Exception as exc:  # noqa: BLE001 - the run itself succeeded; say why there are no figures
                 result['figures'] = {'error': f'{type(exc).__name__}: {exc}'}
-        (out / 'result.json').write_text(json.dumps(result, indent=1) + '\n')
+        try:
+            text = strict_json(result)
+        except ValueError as exc:  # a diverged learner: never NaN in a file, and never exit 0
+            failures.append(('mixer', f'the result is not finite: {exc}'))
+            rc = rc if rc not in (0, 130) else 1
+            result = finite_or_none(result)
+            result['complete'] = False
+            result['error'] = f'non-finite values (written as null): {exc}'
+            text = json.dumps(result, indent=1, allow_nan=False) + '\n'
+        try:
+            (out / 'result.json').write_text(text)
+        except OSError as exc:
+            failures.append(('run', f'cannot write {out / "result.json"}: {exc.strerror}'))
+            rc = rc or 1
         names = result['controllers']
-        probs = ', '.join(f'{n}={p:.4f}' for n, p in zip(names, result['final_probabilities']))
+        probs = ', '.join(f'{n}={p:.4f}' if p is not None else f'{n}=nan'
+                          for n, p in zip(names, result['final_probabilities']))
         print(f'final probabilities after {result["iterations"]} updates ({result["ticks"]} ticks, '
               f'{settings["wall_time_s"]:.1f} s): {probs}', flush=True)
-        print(f'c_bar = {result["c_bar"]:.4f} on {result["support"]}; result in {out / "result.json"}'
+        c_bar = f'{result["c_bar"]:.4f}' if isinstance(result.get('c_bar'), float) else str(result.get('c_bar'))
+        print(f'c_bar = {c_bar} on {result["support"]}; result in {out / "result.json"}'
               + (f'; bag in {bag_dir}' if bag_dir else ''), flush=True)
+    if rc == 2:  # a node refused its parameters: its one line, once
+        for node, line in config_errors:
+            print(f'improper-mixer-run: error: node {node!r} refused its parameters: {line} '
+                  f'(log: {logs / (node + ".log")})', file=sys.stderr)
+        return rc
     for node, reason in failures:
         print(f'improper-mixer-run: node {node!r} failed: {reason}', file=sys.stderr)
         if logs is not None and (logs / f'{node}.log').exists():
