@@ -195,6 +195,7 @@ def _apply_params(scenario, params: dict):
             raise ValueError(f'parameter overrides must map node -> {{parameter: value}}, got {node}: {values!r}')
         if node not in nodes:
             raise ValueError(f'no node {node!r} in scenario {s.name}; nodes: {", ".join(nodes)}')
+    scenarios.check_overrides(s, params)
     for node in sorted(params, key=lambda n: n != 'all'):  # 'all' first: a node's own value wins
         values = params[node]
         sections = ([s.plant, s.mixer, *(p for _, p in s.controllers)] if node == 'all' else
@@ -502,6 +503,52 @@ def evaluate_mixture(name: str, probabilities, seed: int = 0, eval_episodes: int
 
 
 # -- running ------------------------------------------------------------------------------------------
+#: A run of more plant steps than this is announced with its estimated size (it takes minutes).
+LONG_RUN_STEPS = 2e8
+
+
+def _check_out_dir(out: pathlib.Path) -> None:
+    """``out`` is (made) a writable directory: one-line ValueError otherwise, before any work."""
+    from .run import check_writable_dir
+    check_writable_dir(out, '--out')
+
+
+def estimate_resources(exp: 'Experiment', trials: int, iterations: int, eval_episodes: int,
+                       grid_points: int = 41, falls_trials: int = 100, falls_horizon: int = 500):
+    """(peak bytes, plant steps) of :func:`run_experiment` with these sizes, estimated.
+
+    The peak is the larger of one training iteration (every trial's episodes in one batch: the
+    plant noise blocks, the selection uniforms and a few doubles per tick of the rollout) and the
+    evaluation (:meth:`Experiment.mc_values` chunks of at most 200,000 episodes, plus the shared
+    noise blocks), plus the histories (probabilities, returns and each learner's theta history).
+    """
+    lt = exp.episode_length
+    stride = noise_stride(exp.plant, lt)
+    per_update = 0 if exp.estimator == 'exact' else int(exp.learner(0).episodes_per_update)
+    batch = trials * per_update
+    train = 8.0 * batch * (stride + 4 * lt + 4 * exp.M)
+    rows = 0 if exp.mdp is not None else max(eval_episodes, min(200_000, eval_episodes * max(grid_points, exp.M + 1)))
+    evaluation = 8.0 * (rows * (stride + 4 * lt) + eval_episodes * (stride + lt))
+    history = 8.0 * (iterations + 1) * trials * (3 * exp.M + 4)
+    steps = batch * lt * iterations + (0 if exp.mdp is not None else
+                                       (exp.M + 1 + grid_points) * eval_episodes * lt)
+    return max(train, evaluation) + history, steps
+
+
+def check_resources(exp, trials, iterations, eval_episodes, grid_points=41, falls_trials=100, falls_horizon=500,
+                    warn: bool = True) -> None:
+    """ValueError (one line) when the run would need more memory than /proc/meminfo says is
+    available; a one-line warning on stderr when it is long (more than :data:`LONG_RUN_STEPS`)."""
+    from .run import check_memory
+    need, steps = estimate_resources(exp, trials, iterations, eval_episodes, grid_points, falls_trials, falls_horizon)
+    check_memory(need, f'{exp.name} with {trials} trials, episodes of {exp.episode_length} ticks and '
+                 f'{eval_episodes} evaluation episodes', 'use fewer --trials, a shorter --episode-length or fewer '
+                 '--eval-episodes')
+    if warn and steps > LONG_RUN_STEPS:
+        print(f'improper-mixer-experiment: warning: about {steps:.2g} plant steps and {need / 2**30:.1f} GiB: '
+              'this takes a long time (the paper uses 20 trials)', file=sys.stderr, flush=True)
+
+
 def run_experiment(name: str, *, trials: int = 20, iterations: int | None = None, out=None,
                    plots: bool = True, progress: bool = True, write: bool = True,
                    eval_episodes: int = 2000, grid_points: int = 41, falls_trials: int = 100,
@@ -537,10 +584,16 @@ def run_experiment(name: str, *, trials: int = 20, iterations: int | None = None
     t_start = time.perf_counter()
     exp = Experiment(name, **settings)
     name = exp.name  # a scenario file's stem
+    if write:  # before any work: a read-only or non-directory --out is one line, not a lost run
+        out = pathlib.Path(out) if out else pathlib.Path('results') / name
+        _check_out_dir(out)
     iterations = exp.spec.iterations if iterations is None else int(iterations)
     trials = int(trials)
     if trials < 1 or iterations < 0:
         raise ValueError(f'need trials >= 1 and iterations >= 0, got {trials}, {iterations}')
+    if exp.mdp is None and int(eval_episodes) < 2:
+        raise ValueError(f'eval_episodes must be >= 2 (a Monte-Carlo value and its standard error), got {eval_episodes}')
+    check_resources(exp, trials, iterations, eval_episodes, grid_points, falls_trials, falls_horizon)
     learners = [exp.learner(t) for t in range(trials)]
     runner = exp.runner(trials)
     probs = np.empty((iterations + 1, trials, exp.M))
@@ -558,6 +611,9 @@ def run_experiment(name: str, *, trials: int = 20, iterations: int | None = None
             mean_returns[k, t] = rec.mean_return
             grad_norms[k, t] = float(np.linalg.norm(rec.gradient))
         probs[k + 1] = [lr.probabilities for lr in learners]
+        if not np.all(np.isfinite(probs[k + 1])):
+            raise ValueError(f'the mixture diverged at iteration {k + 1} (non-finite probabilities; learning rate '
+                             f"{exp.settings['learning_rate']:g} too large?)")
         steps_hist[k + 1] = runner.env_steps_per_trial
     if progress:
         bar.close()
@@ -619,13 +675,11 @@ def run_experiment(name: str, *, trials: int = 20, iterations: int | None = None
     result['train_time_s'] = train_time
     result = _jsonable(result)
     if write:
-        out = pathlib.Path(out) if out else pathlib.Path('results') / name
-        out.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(out / 'history.npz', probabilities=probs, mean_returns=mean_returns,
                             gradient_norms=grad_norms, env_steps=steps_hist, controllers=np.array(exp.names))
         if plots:
             result['figures'] = [str(p.name) for p in _plot(exp, result, probs, mean_returns, out, switch_its)]
-        (out / 'result.json').write_text(json.dumps(result, indent=1) + '\n')
+        (out / 'result.json').write_text(json.dumps(result, indent=1, allow_nan=False) + '\n')
         result['out'] = str(out)
     return result
 
@@ -690,7 +744,8 @@ def _plot(exp: Experiment, result, probs, mean_returns, out, switches):
 
 # -- CLI ----------------------------------------------------------------------------------------------
 def _parser():
-    p = argparse.ArgumentParser(
+    from .run import _Parser
+    p = _Parser(
         prog='improper-mixer-experiment',
         description='Offline reproduction of the paper\'s simulations, all trials in one numpy batch. '
                     'Defaults are the paper\'s (GradEst, lr 1e-4, #runs=10, #rollouts=10, lt=30, '
@@ -700,21 +755,22 @@ def _parser():
                     + ', '.join(f'{n} {s.iterations}' for n, s in SPECS.items()) + '.')
     p.add_argument('name', metavar='NAME', type=_experiment_name,
                    help='one of: ' + ', '.join(EXPERIMENTS) + ' (or a scenario .yaml file)')
-    p.add_argument('--trials', type=int, default=20, help='independent trials (default 20, the paper)')
-    p.add_argument('--iterations', type=int, default=None, help='gradient updates per trial')
-    p.add_argument('--seed', type=int, default=None, help="the run's seed (default: the scenario's, 0)")
+    p.add_argument('--trials', type=positive_int, default=20, help='independent trials (default 20, the paper)')
+    p.add_argument('--iterations', type=nonnegative_int, default=None, help='gradient updates per trial')
+    p.add_argument('--seed', type=seed_int, default=None, help="the run's seed (default: the scenario's, 0)")
     p.add_argument('--out', default=None, help='output directory (default results/NAME)')
     p.add_argument('--estimator', choices=ESTIMATORS, default=None,
                    help='gradient estimator (exact: finite MDPs only)')
-    p.add_argument('--learning-rate', type=float, default=None)
-    p.add_argument('--runs', type=int, default=None, help='GradEst #runs')
-    p.add_argument('--rollouts', type=int, default=None, help='GradEst #rollouts')
-    p.add_argument('--episodes', type=int, default=None, help='episodes per update (score estimator)')
-    p.add_argument('--episode-length', type=int, default=None, help='lt, ticks per episode')
-    p.add_argument('--alpha', type=float, default=None, help='GradEst perturbation radius (default 1/sqrt(#runs))')
-    p.add_argument('--rescale', type=float, default=None, help='GradEst g <- c g/||g|| (0: off)')
-    p.add_argument('--gamma', type=float, default=None, help='discount factor')
-    p.add_argument('--dwell-ticks', type=int, default=None)
+    p.add_argument('--learning-rate', type=positive_float, default=None)
+    p.add_argument('--runs', type=positive_int, default=None, help='GradEst #runs')
+    p.add_argument('--rollouts', type=positive_int, default=None, help='GradEst #rollouts')
+    p.add_argument('--episodes', type=positive_int, default=None, help='episodes per update (score estimator)')
+    p.add_argument('--episode-length', type=positive_int, default=None, help='lt, ticks per episode')
+    p.add_argument('--alpha', type=nonnegative_float, default=None,
+                   help='GradEst perturbation radius (default 1/sqrt(#runs))')
+    p.add_argument('--rescale', type=nonnegative_float, default=None, help='GradEst g <- c g/||g|| (0: off)')
+    p.add_argument('--gamma', type=unit_float, default=None, help='discount factor in (0, 1)')
+    p.add_argument('--dwell-ticks', type=positive_int, default=None)
     p.add_argument('--no-plant-crn', action='store_true',
                    help='two-sided without common plant noise (what a ROS graph can do)')
     p.add_argument('--theta0', default=None,
@@ -722,10 +778,53 @@ def _parser():
                         "(p0 ~ Dirichlet(1,...,1) per trial)")
     p.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',
                    help='override a scenario file parameter, e.g. --set plant.reward=alive (repeatable)')
-    p.add_argument('--eval-episodes', type=int, default=2000, help='Monte-Carlo episodes per value')
+    p.add_argument('--eval-episodes', type=eval_episodes_int, default=2000,
+                   help='Monte-Carlo episodes per value (>= 2)')
     p.add_argument('--no-plots', action='store_true', help='do not draw PNGs')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     return p
+
+
+def positive_int(text):
+    from .run import positive_int as check
+    return check(text)
+
+
+def nonnegative_int(text):
+    """0 or a positive int (0 iterations: evaluate the initial mixture only)."""
+    from .run import positive_int as check
+    return 0 if str(text).strip() == '0' else check(text)
+
+
+def seed_int(text):
+    from .run import seed_int as check
+    return check(text)
+
+
+def positive_float(text):
+    from .run import positive_float as check
+    return check(text)
+
+
+def nonnegative_float(text):
+    from .run import nonnegative_float as check
+    return check(text)
+
+
+def unit_float(text):
+    """A discount factor: a number in (0, 1)."""
+    value = positive_float(text)
+    if not value < 1.0:
+        raise argparse.ArgumentTypeError(f'must be in (0, 1), got {text}')
+    return value
+
+
+def eval_episodes_int(text):
+    """Monte-Carlo episodes per value: >= 2 (the standard error needs two)."""
+    value = positive_int(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(f'must be >= 2 (a value and its standard error), got {value}')
+    return value
 
 
 def _experiment_name(text):
@@ -738,28 +837,46 @@ def _experiment_name(text):
 def _theta0_arg(s):
     if s is None or s in ('ones', 'paper', 'random'):
         return s
-    if ',' in s:
-        return [float(x) for x in s.split(',')]
-    return float(s)
+    try:
+        values = [float(x) for x in s.split(',')]
+    except ValueError:
+        raise ValueError(f"--theta0 takes a number, comma-separated numbers, 'ones' or 'random', got {s!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f'--theta0 must be finite, got {s!r}')
+    return values if ',' in s else values[0]
 
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    import warnings
     try:
-        params = parse_set(args.set)
-        result = run_experiment(
-            args.name, trials=args.trials, iterations=args.iterations, out=args.out, plots=not args.no_plots,
-            progress=not args.quiet, eval_episodes=args.eval_episodes, seed=args.seed,
-            estimator=args.estimator, learning_rate=args.learning_rate, runs=args.runs,
-            rollouts=args.rollouts, episodes=args.episodes, episode_length=args.episode_length,
-            alpha=args.alpha, rescale=args.rescale, dwell_ticks=args.dwell_ticks, gamma=args.gamma,
-            theta0=_theta0_arg(args.theta0), params=params or None,
-            plant_crn=False if args.no_plant_crn else None)
-    except ValueError as exc:
-        print(f'improper-mixer-experiment: error: {exc}', file=sys.stderr)
+        with warnings.catch_warnings():
+            # a diverging mixture is reported in one line below (not numpy's RuntimeWarnings on the way)
+            warnings.simplefilter('ignore', RuntimeWarning)
+            result = _run_from_args(args)
+    except (ValueError, OverflowError, FloatingPointError) as exc:  # bad settings, or a learner refusing a step
+        print(f'improper-mixer-experiment: error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}',
+              file=sys.stderr)
+        return 2
+    except MemoryError:
+        print('improper-mixer-experiment: error: out of memory (use fewer --trials, a shorter --episode-length '
+              'or fewer --eval-episodes)', file=sys.stderr)
         return 2
     print(_summary(result))
     return 0
+
+
+def _run_from_args(args) -> dict:
+    """:func:`run_experiment` with the command line's settings."""
+    params = parse_set(args.set)
+    theta0 = _theta0_arg(args.theta0)
+    return run_experiment(
+        args.name, trials=args.trials, iterations=args.iterations, out=args.out, plots=not args.no_plots,
+        progress=not args.quiet, eval_episodes=args.eval_episodes, seed=args.seed,
+        estimator=args.estimator, learning_rate=args.learning_rate, runs=args.runs,
+        rollouts=args.rollouts, episodes=args.episodes, episode_length=args.episode_length,
+        alpha=args.alpha, rescale=args.rescale, dwell_ticks=args.dwell_ticks, gamma=args.gamma,
+        theta0=theta0, params=params or None, plant_crn=False if args.no_plant_crn else None)
 
 
 def _summary(r) -> str:
@@ -771,7 +888,8 @@ def _summary(r) -> str:
              f'  final probabilities: {fp}',
              f"  c_bar = {r['c_bar']:.4f} on {r['support']}"]
     for k, v in r.get('values', {}).items():
-        lines.append(f"  value {k}: {v['value']:.4f} ± {v['se']:.4f}" if v.get('value') is not None else f'  value {k}: -')
+        se = f" ± {v['se']:.4f}" if v.get('se') is not None else ''
+        lines.append(f"  value {k}: {v['value']:.4f}{se}" if v.get('value') is not None else f'  value {k}: -')
     if 'v_star' in r:
         lines.append(f"  V* = {r['v_star']:.6f} at pi* = {np.round(r['pi_star'], 4).tolist()}")
     ft = r.get('falls_table')
