@@ -693,6 +693,8 @@ class ProcessGraph:
         for n, p in self.procs.items():
             if p.returncode not in (0, None) and not any(f[0] == n for f in self.failures):
                 self.failures.append((n, f'exited with code {p.returncode}'))
+            if p.returncode == 2 and not any(c[0] == n for c in self.config_errors):
+                self.config_errors.append((n, node_error_line(self.logs / f'{n}.log')))
         return mixer_rc
 
     def _echo_progress(self, pos: int) -> int:
@@ -883,6 +885,8 @@ def _parser():
                     help='share this ROS_DOMAIN_ID (default: a free domain of the run\'s own, printed)')
     ap.add_argument('--timeout', type=nonnegative_float, default=0.0, help='fail after this many seconds (0: none)')
     ap.add_argument('--quiet', action='store_true', help='print only the final probabilities')
+    ap.add_argument('--dry-run', action='store_true',
+                    help='check the scenario, the flags, the paths and the memory, print the plan, start nothing')
     ap.add_argument('--no-evaluate', dest='evaluate', action='store_false',
                     help="skip the offline evaluation of the learned mixture (falls table, delays, values)")
     return ap
@@ -924,6 +928,11 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f'improper-mixer-run: error: {exc}', file=sys.stderr)
         return 2
+    if args.dry_run:
+        for node in plan:
+            print(f'{node.name}: {node.executable} {json.dumps(node.params, default=str)}')
+        print(f'improper-mixer-run: dry run of {sc.name}: every check passed; nothing started', flush=True)
+        return 0
     mixer_result_path = out / 'mixer_result.json'
     if bag_dir and args.layout == 'processes':
         import importlib.util

@@ -176,6 +176,8 @@ def test_launch_files_compile():
 
 def test_failing_node_is_reported_with_its_log(ros_domain, install_exe, tmp_path):
     proc, result = run_cli(install_exe, ['queues-equal', '--set', 'plant.plant=bogus', '--no-bag'], tmp_path, timeout=90)
-    assert proc.returncode == 1
-    assert "node 'plant' failed" in proc.stderr and 'parameter plant must be one of' in proc.stderr
+    assert proc.returncode == 2  # a configuration error, as the node's own exit code says
+    assert "node 'plant' refused its parameters" in proc.stderr and 'parameter plant must be one of' in proc.stderr
+    assert proc.stderr.count('parameter plant must be one of') == 1  # once, not the log tail too
+    assert str(tmp_path / 'logs' / 'plant.log') in proc.stderr
     assert result is None  # the mixer never ran
