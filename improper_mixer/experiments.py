@@ -255,6 +255,8 @@ class Experiment:
             self.controllers = list(self.plant_spec.default_controllers(self.plant_params))
         else:
             self.scenario = _apply_params(scenarios.load_scenario(path), params or {})
+            from .run import check_mixer_parameters  # the ROS mixer's own start-up validation
+            check_mixer_parameters(self.scenario.mixer)
             settings = dict(self.scenario.mixer)
             self.plant_params = dict(self.scenario.plant)
             self.plant_spec = self.scenario.plant_spec

@@ -243,6 +243,26 @@ def check_file_target(path: str, what: str) -> None:
     check_writable_dir(target.parent, f'the directory of {what}')
 
 
+def check_mixer_parameters(params: dict) -> None:
+    """The mixer's start-up validation (:meth:`improper_mixer.config.MixerConfig.from_params`) on
+    the run's mixer parameters, before any node starts: a bad value is the same one line the
+    mixer would print, without starting (and stopping) a graph first."""
+    from .config import MixerConfig
+    flat = {}
+    for key, value in params.items():
+        if key == 'inputs' and isinstance(value, dict):
+            for name, sub in value.items():
+                for k, v in (sub.items() if isinstance(sub, dict) else ()):
+                    flat[f'inputs.{name}.{k}'] = v
+        else:
+            flat[key] = value
+    flat.pop('use_sim_time', None)
+    try:
+        MixerConfig.from_params(flat)
+    except (ValueError, TypeError) as exc:
+        raise UsageError(f'mixer: {str(exc).splitlines()[0]}') from None
+
+
 def env_domain_id(env) -> int | None:
     """``ROS_DOMAIN_ID`` of ``env`` as an int (None when unset or empty); UsageError if malformed."""
     text = env.get('ROS_DOMAIN_ID', '').strip()
@@ -354,10 +374,13 @@ def run_memory_estimate(sc, plan) -> float:
         stride = noise_stride(plant, lt)
     except Exception:  # noqa: BLE001 - the plant node reports a bad model
         stride = lt
-    try:
-        per_update = max(1, int(scenarios.learner_from_params(len(sc.controllers), mixer).episodes_per_update))
-    except Exception:  # noqa: BLE001 - the mixer reports bad learner settings
-        per_update = 1
+    try:  # an upper bound from the numbers alone (building the learner would allocate them)
+        if mixer['estimator'] == 'score':
+            per_update = max(1.0, float(mixer['episodes']))
+        else:
+            per_update = 2.0 * max(1.0, float(mixer['runs'])) * max(1.0, float(mixer['rollouts']))
+    except (TypeError, ValueError, KeyError):  # the mixer's validation reports them
+        per_update = 1.0
     return 8.0 * (2 * stride + 4 * lt * per_update)
 
 
@@ -912,11 +935,12 @@ def prepare(args):
     if not checkpoint:  # a killed mixer's learning is kept: result.json is written from it
         checkpoint = str(out / 'checkpoint.json')
         mixer.params['checkpoint_path'] = checkpoint
+    check_mixer_parameters({**sc.mixer, **mixer.params})
     check_file_target(checkpoint, 'checkpoint_path')
     result_path = mixer.params.get('result_path')
     if result_path:
         check_file_target(result_path, 'result_path')
-    check_memory(run_memory_estimate(sc, plan), 'one episode of this run',
+    check_memory(run_memory_estimate(sc, plan), 'one update of this run',
                  'use a shorter --episode-length or fewer episodes per update')
     return sc, plan, out, bag_dir, pathlib.Path(checkpoint)
 

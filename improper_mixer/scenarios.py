@@ -200,21 +200,25 @@ def known_parameters(sc: Scenario, node: str, params: dict | None = None) -> set
         known |= set(SIM_NODE_PARAMETERS) | set(spec.defaults)
         view = _ReadKeys(section)
         for reader in (spec.build, spec.phases):
-            try:
-                reader(view)
-            except Exception:  # noqa: BLE001 - a bad value is the node's error to report, not a typo
-                pass
+            _read_or_refuse(reader, view, f'plant ({spec.name})')
         return known | view.read
     kind = sc.controller_kind(node)
     section = dict(dict(sc.controllers)[node] if params is None else params)
     known |= set(kind.node_defaults()) | {'plant_module'}
     view = _ReadKeys(section)
     for reader in (lambda v: kind.build(node, v), kind.state_dim):
-        try:
-            reader(view)
-        except Exception:  # noqa: BLE001 - as above
-            pass
+        _read_or_refuse(reader, view, f'controller {node} ({kind.kind})')
     return known | view.read
+
+
+def _read_or_refuse(reader, view, who: str) -> None:
+    """Call a builder on the recording view; a value it refuses is the node's error, said now in
+    one line (before any node starts) -- and a half-read section cannot tell typos apart."""
+    try:
+        reader(view)
+    except (ValueError, TypeError, KeyError, IndexError, OverflowError, ArithmeticError) as exc:
+        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ValueError(f'{who}: {text}') from None
 
 
 def unknown_key_error(where: str, key: str, known) -> ValueError:

@@ -339,8 +339,14 @@ def test_killed_mixer_result_comes_from_its_checkpoint(install_exe, tmp_path):
 
 
 def test_node_parameter_error_is_exit_2_printed_once(install_exe, tmp_path):
-    proc = subprocess.run([_exe(install_exe), 'queues-equal', '--set', 'mixer.estimator=bogus', '--no-bag',
+    proc = subprocess.run([_exe(install_exe), 'queues-equal', '--set', 'plant.mode=bogus', '--no-bag',
                            '--out', str(tmp_path), '--timeout', '90'], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert proc.stderr.count('bogus') == 1, proc.stderr
-    assert "node 'mixer' refused its parameters" in proc.stderr and 'Traceback' not in proc.stderr
+    assert "node 'plant' refused its parameters" in proc.stderr and 'Traceback' not in proc.stderr
+    # what the mixer would refuse is refused before anything starts, in the mixer's words
+    proc = subprocess.run([_exe(install_exe), 'queues-equal', '--set', 'mixer.estimator=bogus', '--no-bag',
+                           '--out', str(tmp_path / 'b')], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and proc.stderr.count('\n') == 1, proc.stderr
+    assert "mixer: parameter 'estimator' must be one of" in proc.stderr
+    assert not (tmp_path / 'b' / 'logs').exists()
