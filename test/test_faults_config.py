@@ -136,21 +136,19 @@ def test_improper_mixer_run_reports_bad_input(ros_domain, tmp_path):
     assert p.returncode == 2 and len(lines) == 1, p.stderr
     assert "unknown scenario 'queues-nowhere'" in lines[0] and 'queues-equal' in lines[0]
     assert not (tmp_path / 'a').exists()
-    # a bad mixer parameter through the orchestrator: the mixer's own error line, a non-zero exit,
-    # and nothing forwarded
+    # a bad mixer parameter through the orchestrator: refused in the mixer's own words before any
+    # node starts (one line, exit 2), and nothing forwarded
     probe = Probe(ros_domain, '/queues_equal')
     try:
-        p = subprocess.run([run, 'queues-equal', '--learning-rate', '0', '--no-bag', '--iterations', '1',
+        p = subprocess.run([run, 'queues-equal', '--set', 'mixer.learning_rate=0', '--no-bag', '--iterations', '1',
                             '--out', str(tmp_path / 'b'), '--domain-id', str(ros_domain), '--timeout', '60'],
                            capture_output=True, text=True, timeout=90, env=env)
-        time.sleep(0.2)
     finally:
         probe.close()
-    assert p.returncode != 0, p.stdout + p.stderr
-    mixer_log = (tmp_path / 'b' / 'logs' / 'mixer.log').read_text()
-    errors = [line for line in mixer_log.splitlines() if 'error' in line.lower()]
-    assert len(errors) == 1 and "parameter 'learning_rate' must be > 0" in errors[0], mixer_log
-    assert "parameter 'learning_rate' must be > 0" in p.stderr  # the orchestrator shows the mixer's log
+    lines = [line for line in p.stderr.splitlines() if line.strip()]
+    assert p.returncode == 2 and len(lines) == 1, p.stdout + p.stderr
+    assert "parameter 'learning_rate' must be > 0" in lines[0]
+    assert not (tmp_path / 'b' / 'logs').exists()  # no node was started
     assert not probe.commands
 
 
