@@ -21,8 +21,21 @@ for all but the plant) in one section per node named ``/<ns>/<node>`` (see
 and its output in ``DIR/logs/<node>.log``. The mixer stops by itself after ``--iterations``
 updates; the orchestrator then stops the other processes (SIGINT, then SIGTERM, then SIGKILL, by
 process group), writes ``DIR/result.json`` and prints the final probabilities. It exits 0 when
-every node exited 0; otherwise (a node died, failed to stop, or ``--timeout`` passed) it prints
+every node exited 0; 2 for a bad command line, scenario file, path, environment or parameter
+(one line: before any node starts when it can be seen from here, otherwise the refusing node's
+own error line, once); otherwise (a node died, failed to stop, or ``--timeout`` passed) it prints
 the failing node's log tail and exits 1 (130 after SIGINT/SIGTERM, which stop everything cleanly).
+
+Isolation: a run takes a ROS domain of its own, one that no other run holds (a lock file per
+domain, :data:`DOMAIN_LOCK_DIR`) and no participant uses (no bound UDP port of the domain's RTPS
+range), and prints it; two runs at once never hear each other's plant. ``--domain-id N`` shares
+domain N instead, and says so. Every node gets SIGTERM when the orchestrator dies
+(PR_SET_PDEATHSIG), and a watchdog process SIGKILLs a node that outlives that by
+:data:`STOP_GRACE` s, so a SIGKILLed run leaves nothing running. The mixer checkpoints to
+``DIR/checkpoint.json`` (unless the scenario names a checkpoint_path); if it dies without writing
+its result, ``DIR/result.json`` is rebuilt from that checkpoint (``from_checkpoint``) and the run
+exits 1. result.json is strict JSON: a non-finite value is written as null, flagged, and the run
+exits non-zero. ``--dry-run`` makes every check and prints the plan without starting anything.
 
 ``DIR/result.json`` has the keys of the offline experiment's result (``controllers,
 final_probabilities, final_probabilities_std`` (0: one trial), ``support, c_bar, c_bar_t,
