@@ -594,7 +594,8 @@ def run_experiment(name: str, *, trials: int = 20, iterations: int | None = None
     if trials < 1 or iterations < 0:
         raise ValueError(f'need trials >= 1 and iterations >= 0, got {trials}, {iterations}')
     if exp.mdp is None and int(eval_episodes) < 2:
-        raise ValueError(f'eval_episodes must be >= 2 (a Monte-Carlo value and its standard error), got {eval_episodes}')
+        raise ValueError('eval_episodes must be >= 2 (a Monte-Carlo value and its standard error), '
+                         f'got {eval_episodes}')
     check_resources(exp, trials, iterations, eval_episodes, grid_points, falls_trials, falls_horizon)
     learners = [exp.learner(t) for t in range(trials)]
     runner = exp.runner(trials)

@@ -57,6 +57,7 @@ import json
 import math
 import os
 import pathlib
+import select
 import signal
 import subprocess
 import sys
@@ -75,6 +76,14 @@ DEFAULT_ITERATIONS = 20
 GRAPH_TIMEOUT = 60.0     # s for the plant, controllers (and recorder) to appear on the graph
 STOP_GRACE = 10.0        # s between SIGINT and SIGTERM (Fast DDS takes ~2 s to tear down)
 TERM_GRACE = 5.0         # s between SIGTERM and SIGKILL
+#: Stop the nodes one at a time, each after the previous one has exited, rather than all at once.
+#: A node in destroy_node deletes its Fast DDS endpoints on its main thread; if its event thread is
+#: then handling a remote participant (its removal, or the lease check of one), the two can take
+#: each other's locks (eProsima/Fast-DDS#6502 and #6193: ResourceEvent::unregister_timer against
+#: PDP::check_remote_participant_liveliness) and the node hangs in destroy_node until SIGTERM.
+#: Stopping every node at once makes every teardown overlap every other node's departure; one at a
+#: time, a node deletes its endpoints while its peers are alive and quiet.
+SEQUENTIAL_STOP = True
 #: Domains an isolated run picks from (the test fixtures use 1..100; 232 is the highest domain whose
 #: Fast DDS ports fit in 16 bits).
 AUTO_DOMAINS = range(101, 233)
@@ -564,6 +573,7 @@ class ProcessGraph:
         self.interrupted = False
         self.failures: list = []   # (node, reason)
         self.config_errors: list = []  # (node, its error line): a node refused its parameters
+        self.stop_seconds: dict = {}  # node -> s from SIGINT to its exit
         self.t0 = time.monotonic()
 
     def say(self, text):
@@ -633,20 +643,26 @@ class ProcessGraph:
             rclpy.shutdown(context=ctx)
 
     def stop(self, names):
-        """SIGINT every process group, then SIGTERM, then SIGKILL (by PID; never by name)."""
+        """SIGINT every process group, then SIGTERM, then SIGKILL (by PID; never by name).
+
+        How long each node took to exit after SIGINT is kept in :attr:`stop_seconds` (result.json
+        ``settings.stop_seconds``): a node that comes near :data:`STOP_GRACE` shows there first.
+        """
         live = [n for n in names if n in self.procs and self.procs[n].poll() is None]
+        t_signal = time.monotonic()
         for n in live:
             self._signal(n, signal.SIGINT)
-        self._wait(live, STOP_GRACE)
+        self._wait(live, STOP_GRACE, t_signal)
         still = [n for n in live if self.procs[n].poll() is None]
         for n in still:
             self.failures.append((n, f'did not stop within {STOP_GRACE:.0f} s of SIGINT'))
             self._signal(n, signal.SIGTERM)
-        self._wait(still, TERM_GRACE)
+        self._wait(still, TERM_GRACE, t_signal)
         for n in still:
             if self.procs[n].poll() is None:
                 self._signal(n, signal.SIGKILL)
                 self.procs[n].wait()
+                self.stop_seconds[n] = time.monotonic() - t_signal
 
     def _signal(self, name, sig):
         try:
@@ -654,13 +670,29 @@ class ProcessGraph:
         except ProcessLookupError:
             pass
 
-    def _wait(self, names, grace):
-        deadline = time.monotonic() + grace
+    def _wait(self, names, grace, t_signal):
+        """Until every one of ``names`` has exited or ``grace`` s passed (woken by each exit: pidfds)."""
+        fds = {}
         for n in names:
             try:
-                self.procs[n].wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
+                fds[os.pidfd_open(self.procs[n].pid)] = n
+            except OSError:  # already gone (and reaped)
+                self.procs[n].poll()
+        try:
+            pending = set(fds)
+            deadline = time.monotonic() + grace
+            while pending:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                ready, _, _ = select.select(list(pending), [], [], left)
+                for fd in ready:
+                    self.procs[fds[fd]].wait()
+                    self.stop_seconds[fds[fd]] = round(time.monotonic() - t_signal, 3)
+                pending -= set(ready)
+        finally:
+            for fd in fds:
+                os.close(fd)
 
     def close_logs(self):
         for f in self.files.values():
@@ -717,9 +749,16 @@ class ProcessGraph:
             signal.signal(signal.SIGINT, signal.SIG_IGN)
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
             try:
-                # the mixer first (it writes what it has learned), then the rest
+                # the mixer first (it writes what it has learned), then the rest one at a time
+                # (controllers, plant, recorder last: it records until the end); see
+                # :data:`SEQUENTIAL_STOP` for why not all at once
                 self.stop(['mixer'])
-                self.stop([n for n in reversed(names) if n != 'mixer'])
+                rest = [n for n in reversed(names) if n != 'mixer']
+                if SEQUENTIAL_STOP:
+                    for n in rest:
+                        self.stop([n])
+                else:
+                    self.stop(rest)
             finally:
                 for s, h in old.items():
                     signal.signal(s, h)
@@ -933,11 +972,13 @@ def prepare(args):
     paths, the environment and the memory. Returns ``(scenario, plan, out, bag_dir, checkpoint)``;
     raises :class:`UsageError` / ValueError with one line."""
     sc = scenarios.load_scenario(args.scenario)
-    env_domain_id(os.environ)
+    if args.domain_id is None:
+        env_domain_id(os.environ)
     out = pathlib.Path(args.out or pathlib.Path('results') / sc.name).resolve()
     check_writable_dir(out, '--out')
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime('%Y%m%dT%H%M%SZ')
-    bag_dir = None if args.no_bag else str(pathlib.Path(args.bag or pathlib.Path('bags') / f'{sc.name}-{stamp}').resolve())
+    bag_dir = None if args.no_bag else str(
+        pathlib.Path(args.bag or pathlib.Path('bags') / f'{sc.name}-{stamp}').resolve())
     if bag_dir:
         check_new_dir(pathlib.Path(bag_dir), '--bag')
         if pathlib.Path(bag_dir) == out or out.is_relative_to(pathlib.Path(bag_dir)):
@@ -978,8 +1019,9 @@ def main(argv=None) -> int:
                   'running without a bag', flush=True)
             plan.nodes = [s for s in plan if s.role != 'recorder']
             bag_dir = None
-    for stale in (mixer_result_path, checkpoint):
-        if stale.exists() and not {**sc.mixer, **plan.node('mixer').params}.get('resume'):
+    resume = bool({**sc.mixer, **plan.node('mixer').params}.get('resume'))
+    for stale in (mixer_result_path, out / 'checkpoint.json'):  # this run's own files of an earlier run
+        if stale.exists() and not (resume and stale == checkpoint):
             stale.unlink()
     env = dict(os.environ)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
@@ -1014,6 +1056,8 @@ def _run(args, sc, plan, out, bag_dir, checkpoint, env) -> int:
                 'checkpoint': str(checkpoint)}
     t0 = time.monotonic()
     config_errors = []
+    # a checkpoint of an earlier run (a user's checkpoint_path) is not this run's learning
+    checkpoint_before = checkpoint.stat().st_mtime_ns if checkpoint.exists() else None
     if args.layout == 'single':
         rc, mixer_result, failures = run_single(sc, plan, namespace, out, env, args.timeout, args.quiet)
         logs = None
@@ -1034,7 +1078,8 @@ def _run(args, sc, plan, out, bag_dir, checkpoint, env) -> int:
             except (OSError, ValueError) as exc:
                 failures.append(('mixer', f'unreadable result {mixer_result_path}: {exc}'))
         elif mixer_rc is not None:
-            mixer_result = result_from_checkpoint(sc, plan, checkpoint)
+            fresh = checkpoint.exists() and checkpoint.stat().st_mtime_ns != checkpoint_before
+            mixer_result = result_from_checkpoint(sc, plan, checkpoint) if fresh else None
             if mixer_result is not None:
                 failures.append(('mixer', f'wrote no result at {mixer_result_path}; result.json holds what it had '
                                           f'learned at its last checkpoint {checkpoint} '
@@ -1047,6 +1092,7 @@ def _run(args, sc, plan, out, bag_dir, checkpoint, env) -> int:
         if config_errors and not graph.interrupted:
             rc = 2
         settings['exit_codes'] = {n: p.returncode for n, p in graph.procs.items()}
+        settings['stop_seconds'] = graph.stop_seconds
     settings['wall_time_s'] = time.monotonic() - t0
     if mixer_result is not None:
         result = summarize(sc, mixer_result, settings)

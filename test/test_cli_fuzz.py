@@ -59,7 +59,8 @@ def scenario_texts(draw, values=ODD_VALUES):
         elif op == 'delete':
             del params[key]
         elif op == 'new_key':
-            params[draw(st.sampled_from(['bufer', 'gama', 'learnng_rate', 'x', 'inputs', 'kind', 'plant']))] = draw(values)
+            new_key = draw(st.sampled_from(['bufer', 'gama', 'learnng_rate', 'x', 'inputs', 'kind', 'plant']))
+            params[new_key] = draw(values)
         elif op == 'controllers' and '/**/mixer' in doc:
             names = list(doc['/**/mixer']['ros__parameters'].get('controllers') or [])
             doc['/**/mixer']['ros__parameters']['controllers'] = draw(st.sampled_from(

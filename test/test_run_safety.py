@@ -119,7 +119,8 @@ def test_typos_and_duplicates_are_refused_with_the_closest_name(tmp_path, capsys
          "duplicate key 'buffer'"),
         (scenario_variant(tmp_path, old='[always_q1, always_q2]', new='[always_q1, always_q1]', file='f.yaml'),
          'always_q1 more than once'),
-        (scenario_variant(tmp_path, 'cartpole-symmetric', old='gain_mode: lqr_plus_delta', new='gain_mod: lqr_plus_delta',
+        (scenario_variant(tmp_path, 'cartpole-symmetric', old='gain_mode: lqr_plus_delta',
+                          new='gain_mod: lqr_plus_delta',
                           file='g.yaml'), "did you mean 'gain_mode'"),
     ]
     for path, message in cases:
@@ -138,7 +139,8 @@ def test_typos_and_duplicates_are_refused_with_the_closest_name(tmp_path, capsys
     # every shipped scenario passes the same checks, and a valid --set still works
     for name in scenarios.SCENARIOS:
         scenarios.load_scenario(name)
-    rc, out, err = run_main(capsys, ['queues-equal', '--set', 'plant.buffer=7', '--set', 'mixer.inputs.always_q1.timeout=1',
+    rc, out, err = run_main(capsys, ['queues-equal', '--set', 'plant.buffer=7',
+                                     '--set', 'mixer.inputs.always_q1.timeout=1',
                                      '--out', str(tmp_path / 'o'), '--no-bag', '--dry-run'])
     assert rc == 0 and 'nothing started' in out, err
 
