@@ -365,7 +365,8 @@ class Experiment:
     # -- schedule (non-stationary queues) -------------------------------------------------------
     def phases(self):
         """[(first global episode, label)] of the plant's schedule (the spec's ``phases``; one entry if stationary)."""
-        return list(self.plant_spec.phases(self.plant_params))
+        # a schedule that lists nothing (e.g. a queue plant with its default arrival rates) is one phase
+        return list(self.plant_spec.phases(self.plant_params)) or [(0, None)]
 
     # -- evaluation -----------------------------------------------------------------------------
     def reference_controllers(self):
@@ -466,8 +467,14 @@ def _figures(exp: Experiment, learned, seed, eval_episodes, grid_points=41, fall
             steps += s
             fig['phases'].append({'first_episode': start, 'arrival_rates': rates, 'values': r})
     # the plant's own figures (its registry entry): falls table, delays, bounds, closed forms
-    fig.update(exp.plant_spec.figures(exp, learned, seed, falls_trials=falls_trials, falls_horizon=falls_horizon,
-                                      delay_kw=delay_kw, values=rows))
+    try:
+        fig.update(exp.plant_spec.figures(exp, learned, seed, falls_trials=falls_trials, falls_horizon=falls_horizon,
+                                          delay_kw=delay_kw, values=rows))
+    except (ValueError, TypeError, KeyError, IndexError, ArithmeticError) as exc:
+        # the plant module's own figures failed on these parameters: the learning and the values
+        # stand; say so in the result and on stderr rather than lose the run
+        fig['plant_figures_error'] = f'{exp.plant_spec.name} figures: {type(exc).__name__}: {exc}'
+        print(f"improper-mixer-experiment: warning: {fig['plant_figures_error']}", file=sys.stderr, flush=True)
     if exp.M == 2 and grid_points:
         if len(phases) > 1:
             fig['value_grid'] = []
@@ -542,7 +549,11 @@ def check_resources(exp, trials, iterations, eval_episodes, grid_points=41, fall
     """ValueError (one line) when the run would need more memory than /proc/meminfo says is
     available; a one-line warning on stderr when it is long (more than :data:`LONG_RUN_STEPS`)."""
     from .run import check_memory
-    need, steps = estimate_resources(exp, trials, iterations, eval_episodes, grid_points, falls_trials, falls_horizon)
+    try:
+        need, steps = estimate_resources(exp, trials, iterations, eval_episodes, grid_points, falls_trials,
+                                         falls_horizon)
+    except OverflowError:  # sizes beyond any float: beyond any machine
+        need, steps = math.inf, math.inf
     check_memory(need, f'{exp.name} with {trials} trials, episodes of {exp.episode_length} ticks and '
                  f'{eval_episodes} evaluation episodes', 'use fewer --trials, a shorter --episode-length or fewer '
                  '--eval-episodes')

@@ -380,8 +380,8 @@ def meminfo_available() -> int | None:
 def check_memory(need_bytes: float, what: str, hint: str) -> None:
     """UsageError when ``need_bytes`` (an estimate) exceed what /proc/meminfo says is available."""
     have = meminfo_available()
-    if have is not None and need_bytes > have:
-        raise UsageError(f'{what} needs about {need_bytes / 2**30:.1f} GiB, more than the '
+    if have is not None and not need_bytes <= have:
+        raise UsageError(f'{what} needs about {need_bytes / 2**30:.3g} GiB, more than the '
                          f'{have / 2**30:.1f} GiB this machine has available (/proc/meminfo); {hint}')
 
 
@@ -994,7 +994,11 @@ def prepare(args):
     result_path = mixer.params.get('result_path')
     if result_path:
         check_file_target(result_path, 'result_path')
-    check_memory(run_memory_estimate(sc, plan), 'one update of this run',
+    try:
+        need = run_memory_estimate(sc, plan)
+    except (OverflowError, ValueError, TypeError):  # sizes beyond any float: beyond any machine
+        need = math.inf
+    check_memory(need, 'one update of this run',
                  'use a shorter --episode-length or fewer episodes per update')
     return sc, plan, out, bag_dir, pathlib.Path(checkpoint)
 

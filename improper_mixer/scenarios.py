@@ -58,12 +58,12 @@ class Scenario:
     @property
     def plant_spec(self):
         """The registry entry (:class:`improper_mixer.plants.PlantSpec`) of this scenario's plant."""
-        return plants.plant_spec(self.plant.get('plant'), self.plant.get('plant_module'))
+        return plants.plant_spec(*_names(self.plant, 'plant', 'plant'))
 
     def controller_kind(self, name: str):
         """The registry entry (:class:`improper_mixer.plants.ControllerKind`) of controller ``name``."""
         params = dict(self.controllers)[name]
-        return plants.controller_kind(params.get('kind'), params.get('plant_module'))
+        return plants.controller_kind(*_names(params, 'kind', name))
 
     def build_plant(self):
         return build_plant(self.plant)
@@ -76,6 +76,17 @@ class Scenario:
         s.mixer.update(mixer or {})
         s.plant.update(plant or {})
         return s
+
+
+def _names(params: dict, key: str, node: str):
+    """(``params[key]``, ``params['plant_module']``), each a name or None; ValueError otherwise."""
+    out = []
+    for k in (key, 'plant_module'):
+        value = params.get(k)
+        if value is not None and not isinstance(value, str):
+            raise ValueError(f'{node}.{k} must be a name (a string), got {value!r}')
+        out.append(value or None if k == 'plant_module' else value)
+    return out
 
 
 def _node_section(raw: dict, node: str):
@@ -292,9 +303,8 @@ def check_overrides(sc: Scenario, sets: dict, skip=('recorder',)) -> None:
 def build_plant(params: dict):
     """The numpy plant model for a ``plant`` node's parameters (``plant`` names the registered plant,
     ``plant_module`` optionally the module that defines it; the rest are the model's own)."""
-    kind = params.get('plant')
     try:
-        spec = plants.plant_spec(kind, params.get('plant_module'))
+        spec = plants.plant_spec(*_names(params, 'plant', 'plant'))
     except ValueError as exc:
         raise ValueError(f'plant.plant: {exc}') from None
     return spec.build(params)
@@ -303,7 +313,7 @@ def build_plant(params: dict):
 def build_controller(name: str, params: dict):
     """A base controller object from its node's parameters (``kind`` names the registered kind)."""
     try:
-        kind = plants.controller_kind(params.get('kind'), params.get('plant_module'))
+        kind = plants.controller_kind(*_names(params, 'kind', name))
     except ValueError as exc:
         raise ValueError(f'{name}.kind: {exc}') from None
     return kind.build(name, params)
