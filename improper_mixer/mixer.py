@@ -79,9 +79,10 @@ RESEND_S = 1.0
 # The watchdog period (steady clock): the pace of safe commands while locked or stalled.
 WATCHDOG_S = 0.02
 # A state newer than the tick whose reward is awaited, with no reward for this long: the plant was
-# moved from outside (a reset called by someone else). That many moves within the window are a
+# moved from outside (a reset called by someone else). Long enough that a reward delayed by a loaded
+# machine is not taken for one. That many moves within the window are a
 # storm: the mixer pauses (safe commands) for PAUSE_S, then replays the episode.
-JUMP_S = 1.0
+JUMP_S = 3.0
 STORM_MOVES, STORM_WINDOW_S, PAUSE_S = 3, 10.0, 5.0
 # Selection-stream keys of episodes played without learning (deploy): apart from the learner's.
 DEPLOY_KEYS = 1 << 40

@@ -107,10 +107,12 @@ class MixerNode(MixerParameters, Node):
         self.sub_state = self.create_subscription(
             state_cls, cfg.state_topic, lambda buf: mixer.on_state(self._state_stamp(buf)), STREAM_QOS, raw=True)
         if cfg.reward_type == 'sensor_msgs/msg/JointState':  # [reward, terminated], stamped: from the bytes
-            self.create_subscription(JointState, cfg.reward_topic, self._on_reward, STREAM_QOS, raw=True)
+            self.sub_reward = self.create_subscription(JointState, cfg.reward_topic, self._on_reward, STREAM_QOS,
+                                                       raw=True)
         else:  # std_msgs Float64 / Float32: unstamped
-            self.create_subscription(message_class(cfg.reward_type), cfg.reward_topic,
-                                     lambda msg: mixer.on_reward(None, float(msg.data), False), STREAM_QOS)
+            self.sub_reward = self.create_subscription(message_class(cfg.reward_type), cfg.reward_topic,
+                                                       lambda msg: mixer.on_reward(None, float(msg.data), False),
+                                                       STREAM_QOS)
         if cfg.terminated_topic:
             self.create_subscription(Bool, cfg.terminated_topic, lambda msg: mixer.on_terminated(msg.data), STREAM_QOS)
         self._input_subs = [
@@ -242,6 +244,8 @@ class MixerNode(MixerParameters, Node):
             # otherwise the first state or command can be lost to discovery and the loop never starts
             if not self.sub_state.get_publisher_count():
                 missing.append(f'a publisher on {self.sub_state.topic_name}')
+            if not self.sub_reward.get_publisher_count():  # a first reward lost to discovery is a lost tick
+                missing.append(f'a publisher on {self.sub_reward.topic_name}')
             if not self.pub_cmd.get_subscription_count():
                 missing.append(f'a subscriber on {self.pub_cmd.topic_name}')
         if self.pub_selected.get_subscription_count() < self.cfg.wait_for_observers:

@@ -106,7 +106,8 @@ def topic_table(sc: scenarios.Scenario, namespace: str):
     cmd = sc.mixer['command_type']
     rows = [(f'{namespace}/plant/state', 'sensor_msgs/msg/JointState'),
             (f'{namespace}/plant/reward', 'sensor_msgs/msg/JointState'),
-            (f'{namespace}/plant/command', cmd)]
+            (f'{namespace}/plant/command', cmd),
+            (f'{namespace}/plant/admissible', 'std_msgs/msg/String')]
     rows += [(f'{namespace}/{n}/command', cmd) for n in sc.controller_names]
     rows += [(f'{namespace}/mixer/selected', 'sensor_msgs/msg/JointState'),
              (f'{namespace}/mixer/probabilities', 'std_msgs/msg/Float64MultiArray'),

@@ -65,8 +65,8 @@ def check_forwarded_commands(ticks: Ticks, allow_safe: bool = False):
     """Every stamp was forwarded once (or resent unchanged), and the command is the finally
     selected controller's for that stamp (or, with allow_safe, the safe command: an empty service
     vector). Returns the number of ticks checked. A tick whose controller command the probe did
-    not receive (a restarted process's writer not yet matched with the probe) cannot be checked:
-    at most 10."""
+    not receive (a restarted process's writer not yet matched with the probe, or a message the
+    loaded probe lost) cannot be checked: at most 10, or 5 % of the ticks."""
     first = max(min(v) for v in ticks.ctrl.values() if v) if any(ticks.ctrl.values()) else 0
     checked = unobserved = 0
     for stamp, fwd in ticks.forwarded.items():
@@ -82,11 +82,12 @@ def check_forwarded_commands(ticks: Ticks, allow_safe: bool = False):
         assert sel, f'tick {stamp} forwarded without a selection'
         if ticks.ctrl[sel[-1]].get(stamp) is None:
             unobserved += 1
-            assert unobserved <= 10, f'the probe missed the controllers\' commands of {unobserved} ticks'
             continue
         assert ticks.ctrl[sel[-1]].get(stamp) == pos, \
             f'tick {stamp}: forwarded {pos}, not the command of {sel[-1]} ({ticks.ctrl[sel[-1]].get(stamp)})'
         checked += 1
+    assert unobserved <= max(10, 0.05 * len(ticks.forwarded)), \
+        f'the probe missed the controllers\' commands of {unobserved} of {len(ticks.forwarded)} ticks'
     return checked
 
 

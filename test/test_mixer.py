@@ -18,7 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from improper_mixer.config import MIXER_DEFAULTS, MixerConfig
-from improper_mixer.mixer import ERROR, OK, RESEND_S, TRANSITIONS, WARN, WATCHDOG_S, Mixer, Phase
+from improper_mixer.mixer import ERROR, JUMP_S, OK, RESEND_S, TRANSITIONS, WARN, WATCHDOG_S, Mixer, Phase
 
 DT = 20_000_000   # ns of sim time per tick
 NS = 1_000_000_000
@@ -531,9 +531,9 @@ def test_reset_from_outside_drops_the_episode_replays_it_and_keeps_learning():
     w.start()                      # the first tick's command is on its way to the plant
     plan = w.mixer.plan
     w.outside_reset()              # ... which someone resets meanwhile: the command is now stale
-    w.wait(0.5)
+    w.wait(JUMP_S - 0.1)
     assert w.mixer.outside_moves == 0 and w.mixer.awaiting_reward   # the reward may still come
-    w.until(lambda: w.mixer.outside_moves == 1, 0.6)
+    w.until(lambda: w.mixer.outside_moves == 1, 0.2)
     assert any('moved without' in t for _, t in w.logs)
     assert w.mixer.plan is plan and not w.learner.told        # dropped, not told: replayed
     assert sum(1 for e in w.effects if e[0] == 'reset') == 2   # the replay starts with its own reset
@@ -554,9 +554,9 @@ def test_a_state_before_the_tick_was_answered_is_a_move_from_outside():
 def test_reset_storm_pauses_then_resumes():
     w = World(n=2)
     w.start()
-    for _ in range(3):
+    for _ in range(3):             # JUMP_S apart: within the storm window
         w.outside_reset()
-        w.wait(1.1)
+        w.wait(JUMP_S + 0.1)
     assert w.mixer.phase is Phase.PAUSED and w.diag('learner')[1] == ERROR
     n = len(w.forwarded())
     w.wait(2.0)

@@ -110,11 +110,15 @@ def test_a_second_plant_stops_the_run_and_a_second_mixer_refuses(ros_domain, tmp
     probe = Probe(ros_domain, g.ns, names, record=False)
     try:
         g.start_all(skip=('mixer',))
-        t_first = time.monotonic()
         mixer = g.start_observed(probe, estimator='score', episodes=2, learning_rate=0.01, iterations=0)
         probe.wait_for(lambda: probe.iteration() >= 1, 60, 'an update', g)
-        # the first mixer is past its newcomer window (mixer_node._NEWCOMER_S), so the second is the new one
-        time.sleep(max(0.0, _NEWCOMER_S + 1.0 - (time.monotonic() - t_first)))
+        # the first mixer is past its newcomer window (mixer_node._NEWCOMER_S), so the second is the new
+        # one: its first log line ('mixing ...', written when it was configured) is that old
+        def configured_at():
+            line = next(x for x in mixer.log().splitlines() if ']: mixing ' in x)
+            return float(line.split('] [', 1)[1].split(']', 1)[0])
+        probe.wait_for(lambda: time.time() - configured_at() > _NEWCOMER_S + 1.0, 60,
+                       'the first mixer to be past its newcomer window', g)
         second = g.start('mixer', iterations=0)   # by hand, same name and namespace: it refuses
         rc2 = second.wait(60)
         assert mixer.alive()   # the first one goes on
@@ -128,3 +132,40 @@ def test_a_second_plant_stops_the_run_and_a_second_mixer_refuses(ros_domain, tmp
     assert rc == 2, mixer.log()
     assert '2 plants publish on /queues_equal/plant/state' in mixer.log()
     assert rc2 == 2 and 'publish on /queues_equal/plant' in second.log(), second.log()
+
+
+def test_inadmissible_commands_are_rejected_by_the_mixer_and_never_reach_the_plant(ros_domain, tmp_path):
+    """A third controller (a process of the test) answers every state, stamped right, with the
+    service vector [1, 1], which the two-queue plant cannot serve. The mixer knows the plant's
+    admissible commands (plant/admissible) and rejects it like NaN: never forwarded, counted, the
+    tick redrawn; the plant never sees one and keeps running."""
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    from improper_mixer.ros_util import STREAM_QOS
+    from test_faults_harness import Ticks
+    g = Graph(tmp_path, ros_domain, 'queues-equal')
+    names = [*g.sc.controller_names, 'both']
+    probe = Probe(ros_domain, g.ns, names)
+    both = Node('both', namespace=g.ns, context=probe.ctx)
+    pub = both.create_publisher(JointState, 'both/command', STREAM_QOS)
+    both.create_subscription(JointState, 'plant/state', lambda m: pub.publish(
+        JointState(header=m.header, name=['queue_1', 'queue_2'], position=[1.0, 1.0])), STREAM_QOS)
+    probe.add_node(both)
+    try:
+        g.start_all(skip=('mixer',))
+        mixer = g.start('mixer', controllers=names, estimator='score', episodes=2, learning_rate=0.01,
+                        iterations=4, result_path=str(tmp_path / 'mixer_result.json'))
+        assert mixer.wait(120) == 0, g.logs()
+        time.sleep(0.3)
+        assert g['plant'].alive()
+    finally:
+        g.stop()
+        probe.close()
+    result = read_json(tmp_path / 'mixer_result.json')
+    assert result['iterations'] == 4 and result['rejected_commands'][2] >= result['ticks']
+    assert result['selection_counts'][2] == 0
+    ticks = Ticks(probe, names)
+    assert ticks.forwarded and not [s for s, f in ticks.forwarded.items() if f[0][1] == (1.0, 1.0)]
+    assert 'inadmissible for the plant' in mixer.log()
+    assert 'inadmissible_commands=0,' in g['plant'].log()   # the plant never saw one

@@ -155,7 +155,7 @@ def test_experiment_cli_sizes_are_checked(tmp_path, capsys, monkeypatch):
                            (['queues-equal', '--gamma', '1.5'], '(0, 1)'),
                            (['queues-equal', '--theta0', 'x,y'], 'theta0'),
                            (['queues-equal', '--trials', '2', '--iterations', '2', '--eval-episodes', '10',
-                             '--learning-rate', '1e308'], 'non-finite')]:
+                             '--learning-rate', '1e308'], 'diverged')]:
         try:
             rc = experiments.main(flags + base)
         except SystemExit as exc:
