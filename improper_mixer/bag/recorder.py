@@ -121,17 +121,21 @@ class Recorder(Node):
 
     def __init__(self, node_name: str = 'recorder', **kwargs):
         super().__init__(node_name, **kwargs)
-        dynamic = ParameterDescriptor(dynamic_typing=True)
         stamp = datetime.datetime.now().strftime('%Y_%m_%d-%H_%M_%S')
-        self.declare_parameter('bag', f'rosbag2_{stamp}')
-        self.declare_parameter('topics', None, dynamic)
-        self.declare_parameter('types', Parameter.Type.STRING_ARRAY)
-        self.declare_parameter('latched', ['mixer/probabilities'])
-        self.declare_parameter('depth', 10000)
-        self.declare_parameter('chunk_size', DEFAULT_CHUNK_SIZE)
-        self.declare_parameter('compression', 'zstd')
-        self.declare_parameter('run_parameters', '')
-        self.declare_parameter('sync_interval', 1.0)
+
+        def fixed(text, dynamic_typing=False):
+            # read-only: a recording's settings cannot change under it (ros2 param set is refused)
+            return ParameterDescriptor(description=text, read_only=True, dynamic_typing=dynamic_typing)
+        self.declare_parameter('bag', f'rosbag2_{stamp}', fixed('bag directory to write'))
+        self.declare_parameter('topics', None, fixed("topics to record, or ['all']", True))
+        self.declare_parameter('types', Parameter.Type.STRING_ARRAY,
+                               fixed('message type of each topic (same order); discovered when empty'))
+        self.declare_parameter('latched', ['mixer/probabilities'], fixed('topics subscribed transient-local'))
+        self.declare_parameter('depth', 10000, fixed('subscription history depth'))
+        self.declare_parameter('chunk_size', DEFAULT_CHUNK_SIZE, fixed('MCAP chunk size in bytes'))
+        self.declare_parameter('compression', 'zstd', fixed('MCAP chunk compression: zstd, lz4 or none'))
+        self.declare_parameter('run_parameters', '', fixed("JSON of the run's parameters, kept in the bag"))
+        self.declare_parameter('sync_interval', 1.0, fixed('s between syncs of the file and metadata.yaml'))
 
         topics = self._names('topics')
         types = self._names('types')
