@@ -230,31 +230,33 @@ def node_specific_keys(argv, node_name: str) -> dict:
     parameters files whose last path element is the node's name, and the ``-p`` overrides.
     (Keys of wildcard sections such as ``/**`` are shared by every node and not listed.)"""
     keys = {}
-    for path in params_files(argv):
-        try:
-            with open(path) as f:
-                doc = load_yaml_strict(f.read()) or {}
-        except (OSError, yaml.YAMLError):
-            continue  # check_params_files reports it
-        for section, body in (doc.items() if isinstance(doc, dict) else ()):
-            if str(section).rstrip('/').split('/')[-1] == node_name and isinstance(body, dict):
-                for k in _flatten(body.get('ros__parameters') or {}):
-                    keys.setdefault(k, f'{path} [{section}]')
+    for path, section, params in _sections(argv):
+        if section.rstrip('/').split('/')[-1] == node_name:
+            for k in params:
+                keys.setdefault(k, f'{path} [{section}]')
     for p in cli_parameter_overrides(argv, node_name):
         keys.setdefault(p.name, f'-p {p.name}')
     return keys
 
 
-def check_known_parameters(node, argv) -> None:
+def check_known_parameters(node, argv, allow_shared: bool = False) -> None:
     """ValueError naming the first parameter set for ``node`` that it does not declare, with the
-    closest declared name (a typo such as ``learnng_rate`` would otherwise be ignored)."""
+    closest declared name (a typo such as ``learnng_rate`` would otherwise be ignored).
+
+    ``allow_shared``: a key that the files' wildcard sections also set (:func:`shared_section_keys`)
+    is not an error for a node that does not declare it: the graph plan writes the run's shared
+    values (``--seed``, ``--episode-length``) into every node's own section, and a controller,
+    which has no seed, must take that.
+    """
     import difflib
     declared = list(node.get_parameters_by_prefix('').keys()) + ['use_sim_time']
+    shared = shared_section_keys(argv) if allow_shared else set()
     for key, where in node_specific_keys(argv, node.get_name()).items():
-        if key not in declared and not key.startswith('qos_overrides.'):
-            close = difflib.get_close_matches(key, declared, n=1)
-            hint = f'; did you mean {close[0]!r}?' if close else ''
-            raise ValueError(f'unknown parameter {key!r} for node {node.get_name()} (from {where}){hint}')
+        if key in declared or key.startswith('qos_overrides.') or key in shared:
+            continue
+        close = difflib.get_close_matches(key, declared, n=1)
+        hint = f'; did you mean {close[0]!r}?' if close else ''
+        raise ValueError(f'unknown parameter {key!r} for node {node.get_name()} (from {where}){hint}')
 
 
 # -- added for the simulator and controller nodes (sim_nodes) -------------------------------------
@@ -299,20 +301,5 @@ def section_node_names(argv) -> set:
 
 
 def check_node_parameters(node, argv) -> None:
-    """:func:`check_known_parameters`, except that a key the files' wildcard sections also set
-    (:func:`shared_section_keys`) is not an error for a node that does not declare it.
-
-    The graph plan writes the run's shared values (``--seed``, ``--episode-length``) into every
-    node's own section of its overrides file; a controller, which has no seed, must take that.
-    A key that only the node's own section or a ``-p`` sets and that it does not declare (a typo
-    such as ``bufer``) is a ValueError naming the closest declared name.
-    """
-    import difflib
-    declared = list(node.get_parameters_by_prefix('').keys()) + ['use_sim_time']
-    shared = shared_section_keys(argv)
-    for key, where in node_specific_keys(argv, node.get_name()).items():
-        if key in declared or key.startswith('qos_overrides.') or key in shared:
-            continue
-        close = difflib.get_close_matches(key, declared, n=1)
-        hint = f'; did you mean {close[0]!r}?' if close else ''
-        raise ValueError(f'unknown parameter {key!r} for node {node.get_name()} (from {where}){hint}')
+    """:func:`check_known_parameters` for the simulator and controller nodes (shared keys allowed)."""
+    check_known_parameters(node, argv, allow_shared=True)
