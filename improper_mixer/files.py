@@ -8,16 +8,17 @@ import tempfile
 
 import yaml
 
-__all__ = ['atomic_write_json', 'strict_json', 'load_yaml_strict']
+__all__ = ['atomic_write_json', 'strict_json', 'finite_or_none', 'load_yaml_strict']
 
 
-def _finite_or_none(x):
+def finite_or_none(x):
+    """``x`` with every non-finite float replaced by None (what a strict JSON file can hold)."""
     if isinstance(x, float):
         return x if math.isfinite(x) else None
     if isinstance(x, dict):
-        return {k: _finite_or_none(v) for k, v in x.items()}
+        return {k: finite_or_none(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_finite_or_none(v) for v in x]
+        return [finite_or_none(v) for v in x]
     return x
 
 
@@ -27,7 +28,7 @@ def strict_json(data) -> str:
     try:
         return json.dumps(data, allow_nan=False)
     except ValueError:
-        return json.dumps(_finite_or_none(data), allow_nan=False)
+        return json.dumps(finite_or_none(data), allow_nan=False)
 
 
 def atomic_write_json(path: str, data) -> None:

@@ -67,6 +67,7 @@ import traceback
 
 from . import plants, scenarios
 from .estimators import ROLLOUT_ESTIMATORS
+from .files import finite_or_none
 from .graph_plan import GraphPlan, PlannedNode, coerce_like, namespace_of, parse_set, plan_graph
 
 __all__ = ['main', 'build_plan', 'NodeSpec', 'parse_set', 'topic_table', 'summarize', 'overrides_yaml', 'ros_args']
@@ -420,17 +421,6 @@ def strict_json(data) -> str:
                 walk(v, f'{where}[{i}]')
     walk(data, '')
     return json.dumps(data, indent=1, allow_nan=False) + '\n'
-
-
-def finite_or_none(x):
-    """``x`` with every non-finite float replaced by None (what a strict JSON file can hold)."""
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: finite_or_none(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [finite_or_none(v) for v in x]
-    return x
 
 
 def result_from_checkpoint(sc, plan, path: pathlib.Path) -> dict | None:

@@ -22,6 +22,7 @@ from improper_mixer.policy import softmax
 from improper_mixer.rollout import OfflineRunner, rollout
 from improper_mixer.streams import PLANT, SELECTION, BlockStream
 from mdp_helpers import random_mdp
+from test_learners import BernoulliBandit
 from sim_nodes.finite_mdps import chain_controllers, chain_mdp
 
 
@@ -304,27 +305,6 @@ def test_natural_default_settles_near_the_chain_optimum():
     values = np.array([[value(mdp, K, probabilities=p) for p in row] for row in tail[::10]])
     print(f'\nchain: final mixtures {np.round(tail[-1][:, 0], 3)}, worst gap {(v_star - values).max() / v_star:.4f}')
     assert np.all(np.abs(values - v_star) <= 0.02 * v_star)
-
-
-class BernoulliBandit:
-    """S = 1 plant: the action is a distribution over arms; arm a pays Bernoulli(means[a])."""
-
-    state_dim, start_noise_dim, step_noise_dim = 1, 0, 2
-    state_names = ('bandit',)
-
-    def __init__(self, means):
-        self.means = np.asarray(means, dtype=np.float64)
-        self.action_dim = len(self.means)
-        self.neutral_action = np.full(self.action_dim, 1.0 / self.action_dim)
-
-    def reset(self, noise, episodes=None):
-        return np.zeros((np.asarray(noise).shape[0], 1))
-
-    def step(self, actions, noise):
-        cum = np.cumsum(actions, axis=1)
-        arm = np.minimum(np.sum(noise[:, :1] >= cum[:, :-1], axis=1), self.action_dim - 1)
-        reward = (noise[:, 1] < self.means[arm]).astype(np.float64)
-        return np.zeros((len(arm), 1)), reward, np.zeros(len(arm), dtype=bool)
 
 
 BANDIT_MEANS = np.array([0.9, 0.5, 0.2])

@@ -179,7 +179,7 @@ def test_result_json_is_strict():
     assert json.loads(run.strict_json({'a': [1.0, 2.0]})) == {'a': [1.0, 2.0]}
     with pytest.raises(ValueError, match=r'theta_history\[1\]\[0\] is nan'):
         run.strict_json({'theta_history': [[0.0], [float('nan')]]})
-    assert run.finite_or_none({'p': [float('inf'), 0.5]}) == {'p': [None, 0.5]}
+    assert run.finite_or_none({'p': [float('inf'), 0.5]}) == {'p': [None, 0.5]}   # files.finite_or_none
 
 
 def test_a_free_domain_skips_locked_and_used_ones():
