@@ -250,9 +250,9 @@ def scenario_graph(layout: str, scenario: str, ticks: int, executor: str, env, w
     exe = ROOT / 'install' / 'improper_mixer' / 'lib' / 'improper_mixer' / 'improper-mixer-run'
     cmd = [str(exe), scenario, '--iterations', str(iterations), '--estimator', 'score', '--episodes',
            str(episodes), '--out', str(out), '--no-bag', '--layout', layout, '--timeout', str(timeout),
-           '--set', f'mixer.executor={executor}', *extra]
-    if 'ROS_DOMAIN_ID' in env:
-        cmd += ['--domain-id', env['ROS_DOMAIN_ID']]
+           '--set', f'mixer.executor={executor}', '--set', 'mixer.wait_for_observers=1', *extra]
+    # the probe below listens in this domain: the run must use it (by default a run picks a free one)
+    cmd += ['--domain-id', env.get('ROS_DOMAIN_ID', '0')]
     env = dict(env, IMPROPER_MIXER_EXECUTOR=executor)
     marks = []
     ctx = rclpy.Context()
@@ -260,6 +260,12 @@ def scenario_graph(layout: str, scenario: str, ticks: int, executor: str, env, w
     node = rclpy.create_node('ros_loop_bench', namespace='/' + scenario.replace('-', '_'), context=ctx)
     node.create_subscription(JointState, 'mixer/progress',
                              lambda m: marks.append((time.perf_counter(), float(m.position[3]))), LATCHED_QOS)
+    # the mixer starts once this node hears mixer/selected (wait_for_observers), so no progress
+    # message of a short run is published before this probe is matched; best effort, depth 1: the
+    # fast per-tick topic never queues up in front of the progress messages
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    node.create_subscription(JointState, 'mixer/selected', lambda m: None,
+                             QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT), raw=True)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     try:

@@ -158,8 +158,12 @@ class MixerNode(MixerParameters, Node):
         stamp, numbers = self._command_numbers(buf)
         problem = ''
         if self._admissible is not None:
-            row = self._action_row(buf)
-            problem = self._command_problem(self._admissible, row) if row is not None else ''
+            row = tuple(self._action_row(buf))
+            problem = self._admissible_rows.get(row)
+            if problem is None:  # a few distinct rows in practice (service vectors): checked once each
+                problem = self._command_problem(self._admissible, row)
+                if len(self._admissible_rows) < 4096:
+                    self._admissible_rows[row] = problem
         # matched publishers now: rclpy's message info names no publisher, so a second one on the
         # topic makes every message of it suspect (exclusive_inputs)
         self.mixer.on_command(i, stamp, numbers, buf, self._input_subs[i].get_publisher_count(), problem)
@@ -178,7 +182,11 @@ class MixerNode(MixerParameters, Node):
         except (ValueError, KeyError, TypeError) as exc:
             self.get_logger().warning(f'ignoring the plant\'s admissible commands on {self.cfg.admissible_topic}: {exc}')
             return
+        if not any(desc.get(k) for k in ('lower', 'upper', 'values', 'at_most_one')):
+            self.get_logger().info('the plant admits every finite command: nothing more to check')
+            return   # finiteness is numbers_are_valid's (the cartpole clips its force itself)
         self._admissible, self._action_row, self._command_problem = desc, ACTION_ROWS[encoding], command_problem
+        self._admissible_rows = {}
         self.get_logger().info(f'checking commands against the plant\'s admissible commands ({msg.data})')
 
     def _on_reward(self, buf):
