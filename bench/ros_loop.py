@@ -258,14 +258,18 @@ def scenario_graph(layout: str, scenario: str, ticks: int, executor: str, env, w
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=int(env.get('ROS_DOMAIN_ID', 0)))
     node = rclpy.create_node('ros_loop_bench', namespace='/' + scenario.replace('-', '_'), context=ctx)
-    node.create_subscription(JointState, 'mixer/progress',
-                             lambda m: marks.append((time.perf_counter(), float(m.position[3]))), LATCHED_QOS)
     # the mixer starts once this node hears mixer/selected (wait_for_observers), so no progress
-    # message of a short run is published before this probe is matched; best effort, depth 1: the
-    # fast per-tick topic never queues up in front of the progress messages
+    # message of a short run is published before this probe is matched; that subscription is
+    # dropped at the first progress message, so the timed ticks carry no extra subscriber
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-    node.create_subscription(JointState, 'mixer/selected', lambda m: None,
-                             QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT), raw=True)
+    selected = [node.create_subscription(JointState, 'mixer/selected', lambda m: None,
+                                         QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT), raw=True)]
+
+    def on_progress(m):
+        marks.append((time.perf_counter(), float(m.position[3])))
+        if selected:
+            node.destroy_subscription(selected.pop())
+    node.create_subscription(JointState, 'mixer/progress', on_progress, LATCHED_QOS)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     try:
