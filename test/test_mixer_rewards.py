@@ -27,8 +27,8 @@ def float64_relay(probe):
     from improper_mixer.ros_util import STREAM_QOS
     node = Node('reward_relay', namespace=probe.node.get_namespace(), context=probe.ctx)
     pub = node.create_publisher(Float64, 'plant/reward_f64', STREAM_QOS)
-    node.create_subscription(JointState, 'plant/reward', lambda m: pub.publish(Float64(data=m.position[0])),
-                             STREAM_QOS)
+    node.sub = node.create_subscription(JointState, 'plant/reward', lambda m: pub.publish(Float64(data=m.position[0])),
+                                        STREAM_QOS)
     probe.add_node(node)
     return node
 
@@ -37,9 +37,11 @@ def test_float64_rewards_from_another_process_learn_as_offline(ros_domain, tmp_p
     g = Graph(tmp_path, ros_domain, 'queues-equal')
     names = g.sc.controller_names
     probe = Probe(ros_domain, g.ns, names, record=False)
-    float64_relay(probe)
+    relay = float64_relay(probe)
     try:
         g.start_all(skip=('mixer',))
+        # the relay hears the plant before the mixer starts (else the first reward never reaches it)
+        probe.wait_for(lambda: relay.sub.get_publisher_count() >= 1, 30, 'the relay to match the plant', g)
         mixer = g.start('mixer', iterations=3, result_path=str(tmp_path / 'mixer_result.json'),
                         reward_topic='plant/reward_f64', reward_type='std_msgs/msg/Float64', **SCORE)
         rc = mixer.wait(120)
