@@ -45,6 +45,17 @@ class Client:
         assert future.done(), 'no answer within 20 s'
         return future.result()
 
+    def names(self, timeout=30.0):
+        """The declared parameter names, once the node has declared its own (its parameter
+        services answer from the moment the node exists, before it declares anything)."""
+        import time
+        deadline = time.monotonic() + timeout
+        while True:
+            names = self.call(self.params.list_parameters()).result.names
+            if 'learning_rate' in names or time.monotonic() > deadline:
+                return names
+            time.sleep(0.1)
+
     def get(self, names):
         from rclpy.parameter import parameter_value_to_python
         return [parameter_value_to_python(v) for v in self.call(self.params.get_parameters(names)).values]
@@ -110,7 +121,7 @@ def test_param_set_applies_dynamic_parameters_and_refuses_the_rest_with_a_reason
 
 def test_every_parameter_is_described(mixer):
     _, client = mixer
-    names = client.call(client.params.list_parameters()).result.names
+    names = client.names()
     described = client.call(client.params.describe_parameters(names)).descriptors
     ours = [d for d in described if d.name not in ('use_sim_time', 'start_type_description_service')
             and not d.name.startswith('qos_overrides')]
@@ -158,3 +169,39 @@ def test_typo_and_duplicate_key_in_a_params_file(ros_domain, tmp_path):
         out = proc.communicate()[0]
         assert proc.returncode == 2 and needle in out, out
     assert 'line 4' in out   # the duplicate's error names its line
+
+
+def test_a_parameter_dump_after_param_set_starts_the_mixer_again(ros_domain, tmp_path):
+    """What `ros2 param dump` writes (every parameter's current value) starts the mixer, also after
+    a `param set`; it used to write values the mixer had accepted but could not start with."""
+    import yaml
+    proc = start_mixer(ros_domain)
+    client = Client(ros_domain)
+    try:
+        assert client.set('learning_rate', 1e-9) == (True, '')
+        assert not client.set('learning_rate', 'hello')[0]
+        values = {}
+        for name in client.names():   # one by one: the service answers nothing for a list holding an unset one
+            got = client.get([name])
+            if got:
+                values[name] = got[0]
+    finally:
+        client.close()
+        stop(proc)
+    values = {k: (list(v) if isinstance(v, (list, tuple)) else v) for k, v in values.items()
+              if v is not None and not k.startswith('qos_overrides')}
+    assert values['learning_rate'] == 1e-9
+    dump = tmp_path / 'dump.yaml'
+    dump.write_text(yaml.safe_dump({'/t/mixer': {'ros__parameters': values}}))
+    env = dict(os.environ, ROS_DOMAIN_ID=str(ros_domain))
+    again = subprocess.Popen([installed_executable('mixer'), '--ros-args', '--params-file', str(dump), '-r', '__ns:=/t'],
+                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             start_new_session=True)
+    client = Client(ros_domain)
+    try:
+        assert 'learning_rate' in client.names()   # configured from the dump
+        assert client.get(['learning_rate', 'controllers']) == [1e-9, ['always_q1', 'always_q2', 'lqf']]
+    finally:
+        client.close()
+        out = stop(again)
+    assert again.returncode == 0 and 'error' not in out.lower(), out
