@@ -44,8 +44,8 @@ from .files import atomic_write_json
 from .mixer import WATCHDOG_S, Mixer, Phase, command_values
 from .mixer_parameters import MixerParameters
 from .ros_types import message_class, type_name
-from .ros_util import (LATCHED_QOS, STREAM_QOS, check_known_parameters, check_params_files, cli_parameter_overrides,
-                       fail, set_stamp, spin, stamp_ns)
+from .ros_util import (LATCHED_QOS, STREAM_QOS, check_known_parameters, check_params_files,
+                       fail, set_stamp, spin, stamp_ns, with_cli_overrides)
 
 # The action row a command carries, by plant/admissible's ``encoding``, read from the bytes.
 ACTION_ROWS = {'position': lambda buf: parse_joint_state(buf)[1],
@@ -63,9 +63,7 @@ class MixerNode(MixerParameters, Node):
     def __init__(self, argv=None, **kwargs):
         """``argv``: the process's arguments; their ``-p`` values beat every parameters file."""
         argv = list(sys.argv if argv is None else argv)
-        cli = cli_parameter_overrides(argv, 'mixer')
-        if cli:
-            kwargs['parameter_overrides'] = list(kwargs.get('parameter_overrides') or []) + cli
+        kwargs = with_cli_overrides(kwargs, argv, 'mixer')
         super().__init__('mixer', **kwargs)
         try:
             self._configure(argv)

@@ -14,7 +14,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from .files import load_yaml_strict
 
-__all__ = ['check_params_files', 'params_files', 'cli_parameter_overrides', 'node_specific_keys',
+__all__ = ['check_params_files', 'with_cli_overrides', 'params_files', 'cli_parameter_overrides', 'node_specific_keys',
            'check_known_parameters', 'node_name_from_args', 'shared_section_keys', 'check_node_parameters',
            'section_node_names', 'make_executor', 'spin', 'spin_nodes', 'stamp_ns', 'set_stamp', 'fail', 'STREAM_QOS', 'LATCHED_QOS',
            'CLOCK_QOS', 'DEFAULT_EXECUTOR']
@@ -212,6 +212,15 @@ def cli_parameter_overrides(argv, node_name: str | None = None) -> list:
                 continue
         out.append(Parameter(name, value=_yaml_value(text)))
     return out
+
+
+def with_cli_overrides(kwargs: dict, argv, node_name: str) -> dict:
+    """A node's constructor ``kwargs`` with ``argv``'s ``-p`` values (for ``node_name`` after the
+    remaps) appended to its ``parameter_overrides``, where they beat every parameters file."""
+    cli = cli_parameter_overrides(argv, node_name_from_args(argv, node_name))
+    if not cli:
+        return kwargs
+    return {**kwargs, 'parameter_overrides': list(kwargs.get('parameter_overrides') or []) + cli}
 
 
 def _flatten(d: dict, prefix: str = '') -> dict:

@@ -32,7 +32,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from improper_mixer import plants
-from improper_mixer.ros_util import check_node_parameters, cli_parameter_overrides, node_name_from_args
+from improper_mixer.ros_util import check_node_parameters, with_cli_overrides
 
 from .node_common import (STREAM_QOS, ParameterEntry, StateCodec, command_codec, declare_entries, entries_from_spec,
                           parse_joint_state, run_node)
@@ -48,9 +48,7 @@ class ControllerNode(Node):
         executable); ``argv``: the process's arguments (their ``-p`` values beat every parameters
         file; unknown keys for this node are refused)."""
         argv = list(argv or [])
-        cli = cli_parameter_overrides(argv, node_name_from_args(argv, node_name))
-        if cli:
-            kwargs['parameter_overrides'] = list(kwargs.get('parameter_overrides') or []) + cli
+        kwargs = with_cli_overrides(kwargs, argv, node_name)
         super().__init__(node_name, **kwargs)
         try:
             self._configure(kind, argv)

@@ -66,8 +66,7 @@ from std_srvs.srv import Trigger
 from improper_mixer import plants
 from improper_mixer.cdr import STAMP as _STAMP
 from improper_mixer.plant import noise_stride
-from improper_mixer.ros_util import (check_node_parameters, cli_parameter_overrides, node_name_from_args,
-                                     section_node_names)
+from improper_mixer.ros_util import check_node_parameters, section_node_names, with_cli_overrides
 from improper_mixer.streams import PLANT, EpisodeStream
 
 from .node_common import (CLOCK_QOS, LATCHED_QOS, STREAM_QOS, JointStatePacker, ParameterEntry, StateCodec,
@@ -123,9 +122,7 @@ class SimNode(Node):
 
     def __init__(self, node_name: str = 'plant', *, default_plant: str = 'two_queues', argv=None, **kwargs):
         argv = list(argv or [])
-        cli = cli_parameter_overrides(argv, node_name_from_args(argv, node_name))
-        if cli:
-            kwargs['parameter_overrides'] = list(kwargs.get('parameter_overrides') or []) + cli
+        kwargs = with_cli_overrides(kwargs, argv, node_name)
         super().__init__(node_name, **kwargs)
         try:
             self._configure(default_plant, argv)

@@ -21,19 +21,9 @@ from improper_mixer.plant import noise_stride
 from improper_mixer.policy import softmax
 from improper_mixer.rollout import OfflineRunner, rollout
 from improper_mixer.streams import PLANT, SELECTION, BlockStream
-from mdp_helpers import random_mdp
+from test_estimators import problem
 from test_learners import BernoulliBandit
 from sim_nodes.finite_mdps import chain_controllers, chain_mdp
-
-
-def problem(name):
-    if name == 'chain':
-        mdp = chain_mdp(0.9)
-        K, controllers = chain_controllers()
-        return mdp, K, controllers, np.array([0.8, -0.4]), 200
-    mdp, K = random_mdp(7, 4, 3, 3, gamma=0.5)
-    controllers = [TabularController(f'K{m}', K[m]) for m in range(3)]
-    return mdp, K, controllers, np.array([0.5, -0.3, 0.2]), 40
 
 
 def play(mdp, controllers, probs, n, T, seed, first=0):
