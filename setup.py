@@ -26,6 +26,7 @@ setup(
         'console_scripts': [
             # ROS executables (ros2 run improper_mixer <name>)
             'mixer = improper_mixer.mixer_node:main',
+            'learner = improper_mixer.learner_node:main',  # the fleet's learner (improper_mixer.fleet)
             'replay = improper_mixer.bag.replay:main',
             'recorder = improper_mixer.bag.recorder:main',
             'cartpole_sim = sim_nodes.cartpole_node:main',

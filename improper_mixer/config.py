@@ -60,6 +60,13 @@ MIXER_PARAMETERS = (
     _p('admissible_topic', 'plant/admissible', "std_msgs/String (latched JSON) of the plant's admissible commands: "
        "commands outside them are rejected like NaN; '' = none"),
     _p('reset_service', 'plant/reset', "std_srvs/Trigger reset of the plant; '' = none (episodes are windows)"),
+    _p('reset_episode_service', 'plant/reset_episode',
+       "rcl_interfaces/SetParameters reset for a given episode (integer 'episode'), used instead of reset_service "
+       "when the plant offers it (its noise then follows the episode, not its reset count); '' = never"),
+    _p('fleet_learner', '', "fleet group: the learner node's name (e.g. /queues_equal/learner) whose plans this "
+       "mixer plays and to which it sends its episodes; '' = the mixer's own learner"),
+    _p('learner_timeout', 5.0, 'fleet group: s without a word from the learner after which the group mixes with the '
+       'last theta (orphaned) and tells nothing (> 0)', range=_POSITIVE),
     _p('mode', 'lockstep', f'one of {", ".join(MODES)}'),
     _p('rate', 50.0, 'realtime mode: mixer ticks per second (> 0)', range=_POSITIVE),
     _p('estimator', _LEARNER.estimator, f'gradient estimator: one of {", ".join(ROLLOUT_ESTIMATORS)}'),
@@ -144,6 +151,9 @@ class MixerConfig:
     terminated_topic: str | None = None
     admissible_topic: str | None = MIXER_DEFAULTS['admissible_topic']
     reset_service: str | None = MIXER_DEFAULTS['reset_service']
+    reset_episode_service: str | None = MIXER_DEFAULTS['reset_episode_service']
+    fleet_learner: str | None = None
+    learner_timeout: float = MIXER_DEFAULTS['learner_timeout']
     mode: str = MIXER_DEFAULTS['mode']
     rate: float = MIXER_DEFAULTS['rate']
     episode_length: int = MIXER_DEFAULTS['episode_length']
@@ -212,6 +222,9 @@ class MixerConfig:
             reward_topic=str(p['reward_topic']), reward_type=p['reward_type'],
             terminated_topic=str(p['terminated_topic']) or None,
             admissible_topic=str(p['admissible_topic']) or None, reset_service=str(p['reset_service']) or None,
+            reset_episode_service=(str(p['reset_episode_service']) or None) if str(p['reset_service']) else None,
+            fleet_learner=_fleet_learner(p['fleet_learner']),
+            learner_timeout=_number(p, 'learner_timeout', positive=True),
             mode=mode, rate=_number(p, 'rate', positive=True),
             episode_length=_integer(p, 'episode_length'), dwell_ticks=_integer(p, 'dwell_ticks'),
             iterations=iterations or None,
@@ -224,6 +237,9 @@ class MixerConfig:
             executor=str(p['executor']), wait_for_observers=_integer(p, 'wait_for_observers', zero_ok=True),
             learning=p['learning'], on_finish=p['on_finish'], exclusive_inputs=bool(p['exclusive_inputs']),
         )
+        if cfg.fleet_learner and (cfg.resume or cfg.checkpoint_path):
+            raise ValueError("a fleet group (parameter 'fleet_learner' set) keeps no learner state: "
+                             "'checkpoint_path' and 'resume' belong to the learner node")
         if cfg.resume and not cfg.checkpoint_path:
             raise ValueError("parameter 'resume' is true but 'checkpoint_path' is empty")
         return cfg
@@ -264,6 +280,17 @@ def learner_settings(params: dict, n_controllers: int | None = None) -> LearnerS
         gamma=gamma, seed=seed, runs=_integer(p, 'runs'), rollouts=_integer(p, 'rollouts'),
         alpha=alpha or None, rescale=rescale or None, episodes=_integer(p, 'episodes'),
         theta0=theta0)
+
+
+def _fleet_learner(value) -> str | None:
+    name = str(value).strip()
+    if not name:
+        return None
+    if not name.startswith('/') or name.endswith('/') or '//' in name or \
+            not all(part.replace('_', 'a').isalnum() and not part[0].isdigit() for part in name[1:].split('/')):
+        raise ValueError(f"parameter 'fleet_learner' must be a fully qualified node name such as "
+                         f"/queues_equal/learner, got {value!r}")
+    return name
 
 
 def _number(p: dict, key: str, default=None, *, positive=False, zero_ok=False) -> float:

@@ -20,7 +20,8 @@ import yaml
 
 from .config import MIXER_DEFAULTS
 
-__all__ = ['PlannedNode', 'GraphPlan', 'plan_graph', 'namespace_of', 'parse_set', 'coerce_like']
+__all__ = ['PlannedNode', 'GraphPlan', 'plan_graph', 'plan_fleet', 'namespace_of', 'parse_set', 'coerce_like',
+           'LEARNER_KEYS']
 
 
 def namespace_of(scenario_name: str) -> str:
@@ -75,13 +76,21 @@ class PlannedNode:
 
     name: str
     executable: str | None
-    role: str                      # plant | controller | mixer | recorder
+    role: str                      # plant | controller | mixer | recorder | learner
     params: dict = field(default_factory=dict)
     kind: str | None = None        # the plant's name or the controller's kind
+    namespace: str | None = None   # None: the plan's
+    group: str | None = None       # a fleet group's name (group_<i>), None outside a fleet
+    remaps: tuple = ()             # extra ``-r from:=to`` of this node
 
     @property
     def exe(self) -> str | None:
         return self.executable
+
+    @property
+    def key(self) -> str:
+        """Unique within the plan: the node name, under its group's name in a fleet (group_0/plant)."""
+        return f'{self.group}/{self.name}' if self.group else self.name
 
     @property
     def use_sim_time(self) -> bool:
@@ -102,15 +111,27 @@ class GraphPlan:
     def __len__(self):
         return len(self.nodes)
 
-    def node(self, name: str) -> PlannedNode:
+    def node(self, key: str) -> PlannedNode:
         for n in self.nodes:
-            if n.name == name:
+            if n.key == key:
                 return n
-        raise KeyError(f'{name} is not a node of {self.scenario.name}; nodes: {", ".join(self.names)}')
+        raise KeyError(f'{key} is not a node of {self.scenario.name}; nodes: {", ".join(self.names)}')
 
     @property
     def names(self) -> list:
-        return [n.name for n in self.nodes]
+        return [n.key for n in self.nodes]
+
+    @property
+    def fleet(self) -> bool:
+        return any(n.role == 'learner' for n in self.nodes)
+
+    @property
+    def main(self) -> str:
+        """The node whose exit ends the run: the learner of a fleet, else the mixer."""
+        return 'learner' if self.fleet else 'mixer'
+
+    def namespace_of(self, node: PlannedNode) -> str:
+        return node.namespace or self.namespace
 
     def overrides_yaml(self, nodes=None) -> str:
         """This run's overrides as a parameters file, one section per node under its full name.
@@ -125,7 +146,7 @@ class GraphPlan:
         for n in self.nodes if nodes is None else nodes:
             params = {k: v for k, v in n.params.items() if not (isinstance(v, (list, tuple)) and not v)}
             if params:
-                doc[f'{self.namespace}/{n.name}'] = {'ros__parameters': params}
+                doc[f'{self.namespace_of(n)}/{n.name}'] = {'ros__parameters': params}
         return yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=1 << 16)
 
     def ros_args(self, node: PlannedNode, overrides_file=None, node_name: str | None = None) -> list:
@@ -133,12 +154,17 @@ class GraphPlan:
         args = ['--ros-args', '--params-file', str(self.scenario.path)]
         if overrides_file is not None:
             args += ['--params-file', str(overrides_file)]
-        return args + ['-r', f'__ns:={self.namespace}', '-r', f'__node:={node_name or node.name}']
+        args += ['-r', f'__ns:={self.namespace_of(node)}', '-r', f'__node:={node_name or node.name}']
+        for src, dst in node.remaps:
+            args += ['-r', f'{src}:={dst}']
+        return args
 
     def launch_nodes(self) -> list:
         """``[{name, executable, namespace, params_file, use_sim_time}]`` for launch_ros ``Node``s."""
-        return [{'name': n.name, 'executable': n.executable, 'namespace': self.namespace.lstrip('/'),
-                 'params_file': str(self.scenario.path), 'use_sim_time': n.use_sim_time} for n in self.nodes]
+        return [{'name': n.name, 'executable': n.executable, 'namespace': self.namespace_of(n).lstrip('/'),
+                 'params_file': str(self.scenario.path), 'use_sim_time': n.use_sim_time,
+                 'parameters': {k: v for k, v in n.params.items() if not (isinstance(v, (list, tuple)) and not v)},
+                 'remappings': list(n.remaps)} for n in self.nodes]
 
 
 def plan_graph(sc, *, namespace: str | None = None, shared: dict | None = None, node_params: dict | None = None,
@@ -195,4 +221,56 @@ def plan_graph(sc, *, namespace: str | None = None, shared: dict | None = None, 
         nodes.append(PlannedNode(name, kind.executable, 'controller', params_for(name, section, 'controller'),
                                  kind=kind.kind))
     nodes.append(PlannedNode('mixer', 'mixer', 'mixer', params_for('mixer', sc.mixer, 'mixer')))
+    return GraphPlan(sc, namespace, nodes)
+
+
+#: The mixer-section keys the fleet's learner node takes (improper_mixer.learner_node.LEARNER_NODE_KEYS).
+LEARNER_KEYS = ('controllers', 'estimator', 'learning_rate', 'runs', 'rollouts', 'alpha', 'rescale', 'episodes',
+                'step_size', 'natural_episodes', 'window', 'max_kl', 'momentum', 'reuse', 'exploration', 'gamma',
+                'episode_length', 'dwell_ticks', 'seed', 'iterations', 'theta0', 'theta', 'result_path',
+                'checkpoint_path', 'resume')
+
+
+def plan_fleet(sc, n_groups: int, *, namespace: str | None = None, shared: dict | None = None,
+               node_params: dict | None = None, sets: dict | None = None, group_results: str | None = None) -> GraphPlan:
+    """One learner node and ``n_groups`` plant groups of scenario ``sc`` (see :mod:`improper_mixer.fleet`).
+
+    Group i is :func:`plan_graph`'s graph in ``/<ns>/group_<i>``, its mixer a fleet group
+    (``fleet_learner: /<ns>/learner``, no iterations, checkpoint or resume of its own), and every
+    node of it hears its own plant's sim time (``/clock`` remapped to ``/<ns>/group_<i>/clock``:
+    N plants on one ``/clock`` would make every group's time jump). The learner ``/<ns>/learner``
+    takes the mixer section's learner keys (:data:`LEARNER_KEYS`) plus ``node_params['mixer']``'s
+    (iterations, result and checkpoint paths). ``group_results``: a format with ``{group}`` for
+    each group mixer's result file.
+    """
+    if int(n_groups) != n_groups or n_groups < 1:
+        raise ValueError(f'the number of plant groups must be a positive integer, got {n_groups}')
+    namespace = namespace or namespace_of(sc.name)
+    node_params = dict(node_params or {})
+    mixer_over = dict(node_params.pop('mixer', {}))
+    sets = dict(sets or {})
+    learner_params = {k: v for k, v in {**sc.mixer, **(shared or {}), **mixer_over}.items() if k in LEARNER_KEYS}
+    for src in (sets.get('all', {}), sets.get('mixer', {})):
+        for k, v in src.items():
+            if k in LEARNER_KEYS:
+                learner_params[k] = coerce_like(v, sc.mixer.get(k, MIXER_DEFAULTS.get(k)))
+    for k, v in sets.pop('learner', {}).items():  # --set learner.group_timeout=3
+        learner_params[k] = coerce_like(v, sc.mixer.get(k, MIXER_DEFAULTS.get(k)))
+    learner_params.update({k: v for k, v in (shared or {}).items() if k in LEARNER_KEYS})
+    learner_params = {k: v for k, v in learner_params.items() if v is not None}  # unset (theta): the default
+    learner_params['resume'] = bool(learner_params.get('resume', False))
+    nodes = [PlannedNode('learner', 'learner', 'learner', learner_params)]
+    group_mixer = {k: v for k, v in mixer_over.items() if k not in ('iterations', 'result_path', 'checkpoint_path',
+                                                                     'resume')}
+    for i in range(int(n_groups)):
+        group = f'group_{i}'
+        gns = f'{namespace}/{group}'
+        mixer = {**group_mixer, 'fleet_learner': f'{namespace}/learner', 'iterations': 0,
+                 'checkpoint_path': '', 'resume': False}
+        if group_results:
+            mixer['result_path'] = group_results.format(group=group)
+        g = plan_graph(sc, namespace=gns, shared=shared, node_params={**node_params, 'mixer': mixer}, sets=sets)
+        for node in g.nodes:
+            node.namespace, node.group, node.remaps = gns, group, (('/clock', f'{gns}/clock'),)
+            nodes.append(node)
     return GraphPlan(sc, namespace, nodes)

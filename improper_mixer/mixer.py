@@ -21,6 +21,10 @@ Effects (:class:`Effects`)
 Phases (:class:`Phase`; the allowed transitions are :data:`TRANSITIONS`, checked on every change)::
 
     WAITING   --start-->            RESETTING (RUNNING without a reset service; FINISHED if resumed done)
+                                    | IDLE (a fleet group with no plan yet)
+    IDLE      --a plan came-->      RESETTING | RUNNING   (fleet groups only: waiting for the
+              --learner gone-->     RESETTING | RUNNING   learner's next plan; orphaned: the
+                                                          last theta, nothing told)
     RESETTING --reset answered-->   RUNNING
     RESETTING --refused/no answer-> RESETTING (retry) | FAILED (reset_retries exhausted)
     RUNNING   --episode over-->     RESETTING | RUNNING (next episode) | FINISHED (iterations reached)
@@ -64,6 +68,7 @@ from typing import Protocol
 import numpy as np
 
 from .config import MixerConfig
+from .fleet import episode_of
 from .learners import RolloutPlan
 from .policy import cumulative, sample_index
 from .rollout import accumulate_return
@@ -100,18 +105,20 @@ class Phase(enum.Enum):
     LOCKED = 'locked'         # the emergency lock or dead-man holds: safe commands, no learning
     STALLED = 'stalled'       # no controller is live: safe commands, no learning
     PAUSED = 'paused'         # the plant was moved from outside too often: safe commands, no learning
+    IDLE = 'idle'             # a fleet group waiting for the learner's next plan
     FINISHED = 'finished'     # the configured iterations are done
     FAILED = 'failed'         # a fault ended the run (exit code 2 or 3)
 
 
 _P = Phase
 TRANSITIONS = {
-    _P.WAITING: {_P.RESETTING, _P.RUNNING, _P.LOCKED, _P.FINISHED, _P.FAILED},
+    _P.WAITING: {_P.RESETTING, _P.RUNNING, _P.IDLE, _P.LOCKED, _P.FINISHED, _P.FAILED},
     _P.RESETTING: {_P.RESETTING, _P.RUNNING, _P.LOCKED, _P.FAILED},
-    _P.RUNNING: {_P.RESETTING, _P.RUNNING, _P.STALLED, _P.PAUSED, _P.LOCKED, _P.FINISHED, _P.FAILED},
-    _P.STALLED: {_P.RESETTING, _P.RUNNING, _P.LOCKED, _P.FAILED},
-    _P.PAUSED: {_P.RESETTING, _P.RUNNING, _P.LOCKED, _P.FAILED},
-    _P.LOCKED: {_P.RESETTING, _P.RUNNING, _P.FAILED},
+    _P.RUNNING: {_P.RESETTING, _P.RUNNING, _P.IDLE, _P.STALLED, _P.PAUSED, _P.LOCKED, _P.FINISHED, _P.FAILED},
+    _P.STALLED: {_P.RESETTING, _P.RUNNING, _P.IDLE, _P.LOCKED, _P.FAILED},
+    _P.PAUSED: {_P.RESETTING, _P.RUNNING, _P.IDLE, _P.LOCKED, _P.FAILED},
+    _P.LOCKED: {_P.RESETTING, _P.RUNNING, _P.IDLE, _P.FAILED},
+    _P.IDLE: {_P.RESETTING, _P.RUNNING, _P.IDLE, _P.LOCKED, _P.FINISHED, _P.FAILED},
     _P.FINISHED: set(),
     _P.FAILED: set(),
 }
@@ -161,7 +168,8 @@ class Effects(Protocol):
     def forward(self, payload) -> None: """Publish a controller's command (its bytes) on the output."""
     def send_safe(self, stamp_ns: int) -> None: """Publish the safe command, stamped ``stamp_ns``."""
     def resend(self, payload, stamp_ns: int) -> None: """Publish this tick's command again (payload None: the safe one)."""
-    def call_reset(self, request: int) -> None: """Call the plant's reset; answer with ``on_reset_done(request, ...)``."""
+    def call_reset(self, request: int, episode: int | None = None) -> None:
+        """Call the plant's reset (for run-wide episode ``episode`` when known); answer with ``on_reset_done(request, ...)``."""
     def publish_selected(self, index: int, stamp_ns: int) -> None: """This tick's controller."""
     def publish_probabilities(self, probabilities) -> None: """softmax(theta) after an update (latched)."""
     def publish_progress(self, iteration: int, episodes: int, mean_return: float, ticks: int) -> None: ...
@@ -212,6 +220,9 @@ class Mixer:
         self.episodes = 0
         self.safe_commands = 0
         self.plan = None             # the learner's plan of the episode to play (kept until told)
+        self.reset_episode = None    # its run-wide episode number (the plant noise block), None in deploy
+        self.remote = bool(getattr(learner, 'remote', False))  # a fleet group: the learner is elsewhere
+        self.orphaned = False        # a fleet group whose learner is gone: the last theta, nothing told
         self.learning = cfg.learning
         self.frozen = False          # on_finish: freeze reached: mixing with the learned theta
         self.episode_learns = False  # the current episode's result goes to the learner
@@ -436,6 +447,10 @@ class Mixer:
                 self._moves.clear()
                 self._start_episode()
             return
+        if phase is Phase.IDLE:
+            if self._orphaned():   # the learner is gone: mix with its last theta rather than wait
+                self._start_episode()
+            return
         if phase is Phase.RESETTING:
             if now - self.reset_t0 > cfg.reset_timeout * _NS:
                 self.reset_failure = f'no answer within {cfg.reset_timeout} s'
@@ -480,7 +495,7 @@ class Mixer:
     def on_realtime_tick(self) -> None:
         """``mode: realtime``: account the last tick's rewards, then forward a fresh command."""
         if self.phase is not Phase.RUNNING:
-            if self.phase is Phase.LOCKED:
+            if self.phase in (Phase.LOCKED, Phase.IDLE):  # held safe while locked or between plans
                 self._send_safe(self.node_clock())
             return
         if self.player.t > 0 or self.selected >= 0:
@@ -556,15 +571,22 @@ class Mixer:
         if self.learning and self._iterations_reached():
             self._iterations_done()  # resumed from a checkpoint of the last update
             return
+        plan = None
         if self.learning:
             if self.plan is None:
-                self.plan = self.learner.ask()
+                self.plan = self.learner.ask()   # a fleet group: None until the learner sends one
             plan = self.plan
-        else:  # deploy: the current mixture, on selection keys of its own; nothing is told
+            if plan is None and not self._orphaned():
+                self._enter(Phase.IDLE)
+                return
+        if plan is not None:
+            self.reset_episode = episode_of(self.learner, plan)
+        else:  # deploy, or an orphaned group: the current mixture on selection keys of its own; nothing is told
             plan = RolloutPlan(np.array(self.learner.theta), np.array(self.learner.probabilities),
                                DEPLOY_KEYS + self.deploy_episodes, -1)
             self.deploy_episodes += 1
-        self.episode_learns = self.learning
+            self.reset_episode = None
+        self.episode_learns = self.learning and not self.orphaned
         self.player.begin(plan)
         self.tick_stamp = -1
         self.selected = -1
@@ -579,11 +601,44 @@ class Mixer:
         self.reset_attempts = 0
         self._call_reset()
 
+    def _orphaned(self) -> bool:
+        """A fleet group whose learner went silent (learner_timeout): say so once; it then mixes
+        with the learner's last theta and tells nothing until the learner is heard again."""
+        gone = self.remote and self.learner.gone()
+        if gone and not self.orphaned:
+            self.out.log('warn', f'the learner sent nothing for {self.cfg.learner_timeout} s: mixing with its last '
+                                 f'theta (update {self.learner.iteration}, probabilities '
+                                 f'{np.array2string(np.asarray(self.learner.probabilities), precision=3)}); '
+                                 'nothing is told until it is back')
+        elif not gone and self.orphaned:
+            self.out.log('info', 'the learner is back: learning again from this episode')
+        self.orphaned = gone
+        if gone:
+            self.out.publish_diagnostics()
+        return gone
+
+    # -- fleet groups: the learner's messages ------------------------------------------------------
+    def on_plan(self) -> None:
+        """The learner gave this group a plan (the learner object holds it): play it if idle."""
+        if self.phase is Phase.IDLE:
+            self._start_episode()
+
+    def on_remote_update(self, record) -> None:
+        """The fleet learner made an update (``record``, None if it only said it has finished)."""
+        if record is not None:
+            self.out.publish_probabilities(self.learner.probabilities)
+            self.out.publish_progress(record.iteration, self.episodes, record.mean_return, self.ticks)
+            self.out.log('info', f'update {record.iteration} (fleet learner): probabilities '
+                                 f'{np.array2string(self.learner.probabilities, precision=3)} '
+                                 f'mean return {record.mean_return:.3f}')
+        if self.phase is Phase.IDLE and self._iterations_reached():
+            self._iterations_done()
+
     def _call_reset(self) -> None:
         self.reset_attempts += 1
         self.reset_t0 = self.clock()
         self.reset_request += 1
-        self.out.call_reset(self.reset_request)
+        self.out.call_reset(self.reset_request, self.reset_episode)
 
     def _retry_reset(self) -> None:
         if self.reset_attempts > self.cfg.reset_retries:
@@ -653,7 +708,11 @@ class Mixer:
         self.sent, self.sent_t0, self.resends = (payload, stamp), self.clock(), 0
 
     def _iterations_reached(self) -> bool:
-        return bool(self.cfg.iterations) and self.learner.iteration >= self.cfg.iterations and not self.frozen
+        if self.frozen:
+            return False
+        if self.remote and self.learner.finished:  # the fleet learner has made its updates
+            return True
+        return bool(self.cfg.iterations) and self.learner.iteration >= self.cfg.iterations
 
     def _iterations_done(self) -> None:
         """``iterations`` updates made: stop, or (``on_finish: freeze``) keep mixing without learning."""
@@ -730,7 +789,8 @@ class Mixer:
         cfg = self.cfg
         silent = cfg.lock_timeout is not None and (self.last_lock_rx is None or
                                                   now - self.last_lock_rx > cfg.lock_timeout * _NS)
-        if (self.locked or silent) and self.phase in (Phase.RUNNING, Phase.RESETTING, Phase.STALLED, Phase.PAUSED):
+        if (self.locked or silent) and self.phase in (Phase.RUNNING, Phase.RESETTING, Phase.STALLED, Phase.PAUSED,
+                                                      Phase.IDLE):
             why = (f'{cfg.lock_topic} is true' if self.locked else
                    f'nothing on {cfg.lock_topic} for {cfg.lock_timeout} s (dead-man)')
             self.out.log('warn', f'locked ({why}): sending the safe command, learning paused')
@@ -817,17 +877,26 @@ class Mixer:
                 ('publishers', str(inp.publishers)), ('intruded', str(inp.intruded)),
                 ('seconds_since_last', age), ('probability', f'{probs[i]:.4f}')]))
         phase = self.phase
-        level = (OK if phase in (Phase.RUNNING, Phase.RESETTING, Phase.FINISHED) else
+        cfg = self.cfg
+        level = (WARN if self.orphaned else OK if phase in (Phase.RUNNING, Phase.RESETTING, Phase.FINISHED, Phase.IDLE) else
                  ERROR if phase in (Phase.STALLED, Phase.FAILED, Phase.PAUSED) else WARN)
         message = {Phase.STALLED: 'stalled: no controller is live, safe command, learning paused',
                    Phase.PAUSED: 'paused: the plant was moved from outside too often, safe command',
-                   Phase.LOCKED: 'locked: safe command, learning paused'}.get(phase, phase.value)
+                   Phase.LOCKED: 'locked: safe command, learning paused',
+                   Phase.IDLE: "idle: waiting for the fleet learner's next plan"}.get(phase, phase.value)
+        if self.orphaned:
+            message = (f'orphaned: no word from the learner for {cfg.learner_timeout} s, '
+                       'mixing with its last theta, nothing told')
+
         theta = json.dumps([round(float(x), 6) for x in self.learner.theta])
         rows.append(('mixer: learner', level, message, None, [
             ('iteration', str(self.learner.iteration)), ('episodes', str(self.episodes)),
             ('ticks', str(self.ticks)), ('safe_commands', str(self.safe_commands)),
             ('outside_moves', str(self.outside_moves)), ('theta', theta),
-            ('mode', 'learning' if self.learning else 'frozen' if self.frozen else 'deploy')]))
+            ('mode', 'orphaned' if self.orphaned else
+             'learning' if self.learning else 'frozen' if self.frozen else 'deploy')]
+            + ([('fleet_learner', str(cfg.fleet_learner)), ('results_sent', str(self.learner.results_sent))]
+               if self.remote else [])))
         return rows
 
 

@@ -28,6 +28,7 @@ from functools import partial
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.srv import SetParameters
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
@@ -40,6 +41,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from .cdr import NUMBER_READERS, STAMP, JointStatePacker, parse_joint_state, parse_wrench_force_x, stamp_reader
 from .config import MixerConfig
+from .fleet_link import FleetLink
 from .files import atomic_write_json
 from .mixer import WATCHDOG_S, Mixer, Phase, command_values
 from .mixer_parameters import MixerParameters
@@ -87,10 +89,16 @@ class MixerNode(MixerParameters, Node):
         self._command_numbers = NUMBER_READERS.get(type_name(self.command_cls), self._deserialized_numbers)
         self._state_stamp = stamp_reader(state_cls)
         self.done = Future()
+        self._warned_unkeyed = False
         self._throttled = {}
         self._resolved_names = {}
-        self.mixer = Mixer(cfg, cfg.learner.build(len(self.names)), self, time.monotonic_ns,
-                           lambda: self.get_clock().now().nanoseconds)
+        if cfg.fleet_learner:  # a fleet group: the learner node plans, this mixer plays
+            self.fleet = FleetLink(self, cfg)
+            learner = self.fleet.client
+        else:
+            self.fleet = None
+            learner = cfg.learner.build(len(self.names))
+        self.mixer = Mixer(cfg, learner, self, time.monotonic_ns, lambda: self.get_clock().now().nanoseconds)
         if cfg.resume:
             self._load_checkpoint()
 
@@ -122,6 +130,10 @@ class MixerNode(MixerParameters, Node):
         if cfg.admissible_topic:
             self.create_subscription(String, cfg.admissible_topic, self._on_admissible, LATCHED_QOS)
         self.reset_client = self.create_client(Trigger, cfg.reset_service) if cfg.reset_service else None
+        self.reset_episode_client = (self.create_client(SetParameters, cfg.reset_episode_service)
+                                     if cfg.reset_episode_service else None)
+        if self.fleet is not None:
+            self.fleet.connect(mixer)
 
         self.create_service(SetBool, '~/set_learning', self._on_set_learning)
         self._describe_parameters()
@@ -137,7 +149,8 @@ class MixerNode(MixerParameters, Node):
         self.get_logger().info(
             f'mixing {len(self.names)} controllers {self.names} in {cfg.mode} mode with the {cfg.learner.estimator} '
             f'estimator (episode_length={cfg.episode_length}, gamma={cfg.learner.gamma}, seed={cfg.learner.seed}, '
-            f'iterations={cfg.iterations or "unbounded"})')
+            f'iterations={cfg.iterations or "unbounded"})'
+            + (f'; a fleet group of the learner {cfg.fleet_learner}' if cfg.fleet_learner else ''))
 
     def _on_set_learning(self, request, response):
         if self.mixer.done:
@@ -289,8 +302,25 @@ class MixerNode(MixerParameters, Node):
         else:
             self.pub_cmd.publish(payload)
 
-    def call_reset(self, request):
+    def call_reset(self, request, episode=None):
+        keyed = self.reset_episode_client
+        if episode is not None and keyed is not None and keyed.service_is_ready():
+            req = SetParameters.Request(parameters=[Parameter('episode', value=int(episode)).to_parameter_msg()])
+            keyed.call_async(req).add_done_callback(partial(self._on_reset_episode, request))
+            return
+        if episode is not None and self.fleet is not None and not self._warned_unkeyed:
+            self._warned_unkeyed = True
+            self.log('warn', f'the plant offers no {self.cfg.reset_episode_service}: its noise follows its own reset '
+                             'count, so this group\'s episodes do not reproduce the offline run')
         self.reset_client.call_async(Trigger.Request()).add_done_callback(partial(self._on_reset, request))
+
+    def _on_reset_episode(self, request, future):
+        try:
+            result = future.result().results[0]
+        except Exception as exc:  # noqa: BLE001 - report any transport failure (or an empty answer)
+            self.mixer.on_reset_done(request, None, str(exc) or type(exc).__name__)
+            return
+        self.mixer.on_reset_done(request, bool(result.successful), result.reason)
 
     def publish_selected(self, index, stamp_ns):
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)

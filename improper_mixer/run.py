@@ -68,7 +68,7 @@ import traceback
 from . import plants, scenarios
 from .estimators import ROLLOUT_ESTIMATORS
 from .files import finite_or_none
-from .graph_plan import GraphPlan, PlannedNode, coerce_like, namespace_of, parse_set, plan_graph
+from .graph_plan import GraphPlan, PlannedNode, coerce_like, namespace_of, parse_set, plan_fleet, plan_graph
 
 __all__ = ['main', 'build_plan', 'NodeSpec', 'parse_set', 'topic_table', 'summarize', 'overrides_yaml', 'ros_args']
 
@@ -102,9 +102,21 @@ class UsageError(ValueError):
 NodeSpec = PlannedNode
 
 
-def topic_table(sc: scenarios.Scenario, namespace: str):
+def topic_table(sc: scenarios.Scenario, namespace: str, plants: int | None = None):
     """(topic, type) of every topic of the scenario graph (docs/design.md), fully qualified."""
     cmd = sc.mixer['command_type']
+    if plants:  # a fleet: every group's topics, its clock, and the learner's
+        rows = []
+        for i in range(plants):
+            gns = f'{namespace}/group_{i}'
+            rows += [r for r in topic_table(sc, gns) if r[0] != '/diagnostics' and r[0] != '/clock']
+            rows.append((f'{gns}/clock', 'rosgraph_msgs/msg/Clock'))
+        rows += [(f'{namespace}/learner/{t}', 'std_msgs/msg/String')
+                 for t in ('theta', 'plans', 'results', 'group_status')]
+        rows += [(f'{namespace}/learner/probabilities', 'std_msgs/msg/Float64MultiArray'),
+                 (f'{namespace}/learner/progress', 'sensor_msgs/msg/JointState'),
+                 ('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray')]
+        return rows
     rows = [(f'{namespace}/plant/state', 'sensor_msgs/msg/JointState'),
             (f'{namespace}/plant/reward', 'sensor_msgs/msg/JointState'),
             (f'{namespace}/plant/command', cmd),
@@ -121,7 +133,7 @@ def topic_table(sc: scenarios.Scenario, namespace: str):
 def build_plan(sc: scenarios.Scenario, args, result_path: str, bag_dir: str | None) -> GraphPlan:
     """The run's graph plan (:func:`~improper_mixer.graph_plan.plan_graph`) with the CLI's overrides,
     plus the recorder first when recording: recorder, plant, controllers, mixer."""
-    names = ['plant', 'mixer', 'recorder', *sc.controller_names]
+    names = ['plant', 'mixer', 'recorder', *sc.controller_names] + (['learner'] if args.plants else [])
     sets = parse_set(args.set, nodes=[*names, 'all'])
     scenarios.check_overrides(sc, sets)
     shared = {}
@@ -137,16 +149,25 @@ def build_plan(sc: scenarios.Scenario, args, result_path: str, bag_dir: str | No
     if bag_dir:  # start learning only once the recorder hears the mixer: the bag misses no tick
         mixer['wait_for_observers'] = 1
     mixer = {k: coerce_like(v, scenarios.MIXER_DEFAULTS.get(k)) for k, v in mixer.items()}
-    plan = plan_graph(sc, namespace=namespace_of(sc.name), shared=shared, node_params={'mixer': mixer},
-                      sets=sets)
+    if args.plants:
+        groups = str(pathlib.Path(result_path).parent / 'groups' / '{group}.json')
+        plan = plan_fleet(sc, args.plants, namespace=namespace_of(sc.name), shared=shared,
+                          node_params={'mixer': mixer}, sets=sets, group_results=groups)
+    else:
+        plan = plan_graph(sc, namespace=namespace_of(sc.name), shared=shared, node_params={'mixer': mixer},
+                          sets=sets)
     if bag_dir:  # the recorder starts first; its record of the run holds every node's effective parameters
-        rows = topic_table(sc, plan.namespace)
+        rows = topic_table(sc, plan.namespace, args.plants)
         sections = {'plant': sc.plant, 'mixer': sc.mixer, **dict(sc.controllers)}
-        effective = {n.name: {**sections.get(n.name, {}), **n.params} for n in plan}
-        run_params = {'scenario': sc.name, 'scenario_file': str(sc.path), 'plant': effective['plant'],
-                      'mixer': effective['mixer'], 'controllers': {n: effective[n] for n in sc.controller_names},
+        first = 'group_0/' if args.plants else ''
+        effective = {n.key: {**sections.get(n.name, {}), **n.params} for n in plan}
+        run_params = {'scenario': sc.name, 'scenario_file': str(sc.path), 'plant': effective[first + 'plant'],
+                      'mixer': effective[first + 'mixer'],
+                      'controllers': {n: effective[first + n] for n in sc.controller_names},
+                      'plants': args.plants or 1, 'learner': effective.get('learner'),
                       'overrides': sets, 'cli': {k: v for k, v in vars(args).items() if k != 'set'}}
-        recorder = {**shared, 'use_sim_time': True, 'bag': bag_dir, 'topics': [t for t, _ in rows],
+        # a fleet has a sim time per group (each on its own clock topic): the recorder stamps by wall time
+        recorder = {**shared, 'use_sim_time': not args.plants, 'bag': bag_dir, 'topics': [t for t, _ in rows],
                     'types': [ty for _, ty in rows], 'run_parameters': json.dumps(run_params, default=str)}
         for src in (sets.get('all', {}), sets.get('recorder', {})):
             recorder.update(src)
@@ -391,7 +412,7 @@ def run_memory_estimate(sc, plan) -> float:
     """Bytes the biggest buffers of a run take: the plant's noise block of one episode and the
     mixer's record of one update's episodes (rewards, selections; a few doubles per tick)."""
     from .plant import noise_stride
-    mixer = {**sc.mixer, **plan.node('mixer').params}
+    mixer = {**sc.mixer, **plan.node(plan.main).params}
     lt = int(mixer['episode_length'])
     try:
         plant = sc.build_plant()
@@ -428,7 +449,7 @@ def result_from_checkpoint(sc, plan, path: pathlib.Path) -> dict | None:
     there is no readable checkpoint): the run's result when the mixer was killed."""
     try:
         state = json.loads(path.read_text())
-        mixer = {**sc.mixer, **plan.node('mixer').params}
+        mixer = {**sc.mixer, **plan.node(plan.main).params}
         learner = scenarios.learner_from_params(len(sc.controllers), mixer)
         learner.load_state_dict(state['learner'])
     except (OSError, ValueError, KeyError, TypeError):
@@ -580,15 +601,20 @@ class ProcessGraph:
         if not exe.exists():
             raise FileNotFoundError(f'{exe} is missing: run scripts/setup.sh (colcon build) first')
         cmd = [str(exe), *self.plan.ros_args(spec, self.overrides_file)]
-        log = open(self.logs / f'{spec.name}.log', 'w')
+        path = self.logs / f'{spec.key}.log'   # a fleet group's nodes: logs/group_<i>/<node>.log
+        path.parent.mkdir(parents=True, exist_ok=True)
+        log = open(path, 'w')
         log.write('$ ' + ' '.join(cmd) + '\n')
         log.flush()
-        self.files[spec.name] = log
-        self.procs[spec.name] = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT,
-                                                 stdin=subprocess.DEVNULL, start_new_session=True,
-                                                 preexec_fn=die_with_parent(os.getpid()))
+        self.files[spec.key] = log
+        self.procs[spec.key] = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT,
+                                                stdin=subprocess.DEVNULL, start_new_session=True,
+                                                preexec_fn=die_with_parent(os.getpid()))
         if self.watchdog is not None:
-            self.watchdog.watch(self.procs[spec.name].pid)
+            self.watchdog.watch(self.procs[spec.key].pid)
+
+    def plan_groups(self) -> int:
+        return len({s.group for s in self.plan if s.group})
 
     def _check_alive(self, names):
         for n in names:
@@ -603,8 +629,19 @@ class ProcessGraph:
     def _deadline_passed(self):
         return self.timeout > 0 and time.monotonic() - self.t0 > self.timeout
 
-    def wait_graph(self, names, expect_subscribers: int) -> bool:
-        """Until every node is on the graph and the plant's state has its readers."""
+    def wait_graph(self, specs) -> bool:
+        """Until every node of ``specs`` is on the graph and each plant's state has its readers
+        (the controllers of its graph, and the recorder)."""
+        names = [s.key for s in specs]
+        recorders = sum(1 for s in specs if s.role == 'recorder')
+        readers = {}  # state topic -> readers it needs
+        for s in specs:
+            if s.role == 'plant':
+                readers.setdefault(f'{self.plan.namespace_of(s)}/plant/state', recorders)
+        for s in specs:
+            if s.role == 'controller':
+                readers[f'{self.plan.namespace_of(s)}/plant/state'] += 1
+        where = {s.key: (self.plan.namespace_of(s), s.name) for s in specs}
         import rclpy
         from rclpy.signals import SignalHandlerOptions
         ctx = rclpy.Context()
@@ -612,21 +649,21 @@ class ProcessGraph:
                    signal_handler_options=SignalHandlerOptions.NO)
         node = rclpy.create_node('_improper_mixer_run', namespace=self.namespace, context=ctx,
                                  start_parameter_services=False, enable_rosout=False)
-        state_topic = f'{self.namespace}/plant/state'
         try:
             t_start = time.monotonic()
             while True:
                 if not self._check_alive(self.procs):
                     return False
                 seen = {(ns, n) for n, ns in node.get_node_names_and_namespaces()}
-                missing = [n for n in names if (self.namespace, n) not in seen]
-                if not missing and node.count_subscribers(state_topic) >= expect_subscribers:
+                missing = [n for n in names if where[n] not in seen]
+                short = [t for t, k in readers.items() if node.count_subscribers(t) < k]
+                if not missing and not short:
                     time.sleep(0.5)  # the reverse matches (plant -> readers) settle too
                     return True
                 if time.monotonic() - t_start > GRAPH_TIMEOUT or self._deadline_passed():
                     self.failures.append((missing[0] if missing else 'plant',
                                           f'not on the graph after {time.monotonic() - t_start:.0f} s '
-                                          f'(missing: {missing or "readers of " + state_topic})'))
+                                          f'(missing: {missing or ["readers of " + t for t in short]})'))
                     return False
                 time.sleep(0.1)
         finally:
@@ -696,29 +733,37 @@ class ProcessGraph:
         self.overrides_file = self.out / 'overrides.yaml'
         self.overrides_file.write_text(self.plan.overrides_yaml())
         mixer_rc = None
-        names = [s.name for s in self.plan]
+        names = [s.key for s in self.plan]
+        main = self.plan.main   # the mixer, or a fleet's learner
+        fleet = self.plan.fleet
         try:
             first = [s for s in self.plan if s.role != 'mixer']
             for s in first:
                 self.start(s)
-            self.say(f'started {", ".join(s.name for s in first)} in {self.namespace} '
+            where = self.namespace if not fleet else f'{self.namespace} and {self.namespace}/group_0..{self.plan_groups() - 1}'
+            self.say(f'started {", ".join(s.key for s in first)} in {where} '
                      f'(ROS_DOMAIN_ID={self.env.get("ROS_DOMAIN_ID", "0")}); logs in {self.logs}')
-            readers = sum(1 for s in first if s.role in ('controller', 'recorder'))
-            if not self.wait_graph([s.name for s in first], readers):
+            if not self.wait_graph(first):
                 return None
-            mixer = next(s for s in self.plan if s.role == 'mixer')
-            self.start(mixer)
-            self.say(f'graph is up after {time.monotonic() - self.t0:.1f} s; started the mixer '
-                     f'({mixer.params.get("iterations")} updates)')
+            mixers = [s for s in self.plan if s.role == 'mixer']
+            for mixer in mixers:
+                self.start(mixer)
+            self.say(f'graph is up after {time.monotonic() - self.t0:.1f} s; started '
+                     + (f'{len(mixers)} group mixers' if fleet else 'the mixer')
+                     + f' ({self.plan.node(main).params.get("iterations")} updates)')
             pos = 0
             # A controller that dies does not stop the run: the mixer masks it and learns with the
             # others (it is still reported, and makes the exit code non-zero, at the end). The plant
-            # and the recorder are essential.
-            controllers = [s.name for s in self.plan if s.role == 'controller']
-            essential = [n for n in names if n != 'mixer' and n not in controllers]
+            # and the recorder are essential; in a fleet only the learner and the recorder are (a
+            # group that dies loses its plan to the others).
+            controllers = [s.key for s in self.plan if s.role == 'controller']
+            if fleet:
+                essential = [s.key for s in self.plan if s.role in ('learner', 'recorder')]
+            else:
+                essential = [n for n in names if n != 'mixer' and n not in controllers]
             reported = set()
             while True:
-                mixer_rc = self.procs['mixer'].poll()
+                mixer_rc = self.procs[main].poll()
                 pos = self._echo_progress(pos)
                 if mixer_rc is not None:
                     break
@@ -740,11 +785,14 @@ class ProcessGraph:
             signal.signal(signal.SIGINT, signal.SIG_IGN)
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
             try:
-                # the mixer first (it writes what it has learned), then the rest one at a time
-                # (controllers, plant, recorder last: it records until the end); see
-                # :data:`SEQUENTIAL_STOP` for why not all at once
-                self.stop(['mixer'])
-                rest = [n for n in reversed(names) if n != 'mixer']
+                # the mixer (or learner) first: it writes what it has learned; a fleet's mixers
+                # next; then the rest one at a time (controllers, plant, recorder last: it records
+                # until the end); see :data:`SEQUENTIAL_STOP` for why not all at once
+                self.stop([main])
+                group_mixers = [s.key for s in self.plan if s.role == 'mixer' and s.key != main]
+                if group_mixers:
+                    self.stop(group_mixers)
+                rest = [n for n in reversed(names) if n != main and n not in group_mixers]
                 if SEQUENTIAL_STOP:
                     for n in rest:
                         self.stop([n])
@@ -754,8 +802,8 @@ class ProcessGraph:
                 for s, h in old.items():
                     signal.signal(s, h)
                 self.close_logs()
-        if 'mixer' in self.procs:
-            mixer_rc = self.procs['mixer'].returncode
+        if main in self.procs:
+            mixer_rc = self.procs[main].returncode
         for n, p in self.procs.items():
             if p.returncode not in (0, None) and not any(f[0] == n for f in self.failures):
                 self.failures.append((n, f'exited with code {p.returncode}'))
@@ -764,8 +812,8 @@ class ProcessGraph:
         return mixer_rc
 
     def _echo_progress(self, pos: int) -> int:
-        """Print the mixer's per-update log lines as they come."""
-        path = self.logs / 'mixer.log'
+        """Print the mixer's (a fleet's learner's) per-update log lines as they come."""
+        path = self.logs / f'{self.plan.main}.log'
         try:
             with open(path, errors='replace') as f:
                 f.seek(pos)
@@ -777,7 +825,7 @@ class ProcessGraph:
         keep = chunk.rfind('\n') + 1
         for line in chunk[:keep].splitlines():
             if ']: update ' in line or '[ERROR]' in line or 'finished' in line:
-                self.say('mixer: ' + line.split(']: ', 1)[-1])
+                self.say(f'{self.plan.main}: ' + line.split(']: ', 1)[-1])
         return pos + len(chunk[:keep].encode())
 
 
@@ -947,6 +995,9 @@ def _parser():
     ap.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',
                     help='override a node parameter (YAML value; NODE may be "all"); repeatable')
     ap.add_argument('--layout', choices=('processes', 'single'), default='processes')
+    ap.add_argument('--plants', type=positive_int,
+                    help='N plant groups (plant, controllers, mixer; each in /<ns>/group_<i>) learning one mixture '
+                         'through one learner node (/<ns>/learner); default: one plant and its mixer')
     ap.add_argument('--domain-id', type=domain_int,
                     help='share this ROS_DOMAIN_ID (default: a free domain of the run\'s own, printed)')
     ap.add_argument('--timeout', type=nonnegative_float, default=0.0, help='fail after this many seconds (0: none)')
@@ -974,8 +1025,10 @@ def prepare(args):
         check_new_dir(pathlib.Path(bag_dir), '--bag')
         if pathlib.Path(bag_dir) == out or out.is_relative_to(pathlib.Path(bag_dir)):
             raise UsageError(f'--bag {bag_dir} must not hold --out {out}')
+    if args.plants and args.layout != 'processes':
+        raise UsageError('--plants runs each group as its own processes: it needs --layout processes')
     plan = build_plan(sc, args, str(out / 'mixer_result.json'), bag_dir)
-    mixer = plan.node('mixer')
+    mixer = plan.node(plan.main)  # the node that learns: the mixer, or a fleet's learner
     checkpoint = {**sc.mixer, **mixer.params}.get('checkpoint_path') or ''
     if not checkpoint:  # a killed mixer's learning is kept: result.json is written from it
         checkpoint = str(out / 'checkpoint.json')
@@ -1003,7 +1056,7 @@ def main(argv=None) -> int:
         return 2
     if args.dry_run:
         for node in plan:
-            print(f'{node.name}: {node.executable} {json.dumps(node.params, default=str)}')
+            print(f'{node.key}: {node.executable} {json.dumps(node.params, default=str)}')
         print(f'improper-mixer-run: dry run of {sc.name}: every check passed; nothing started', flush=True)
         return 0
     mixer_result_path = out / 'mixer_result.json'
@@ -1014,7 +1067,7 @@ def main(argv=None) -> int:
                   'running without a bag', flush=True)
             plan.nodes = [s for s in plan if s.role != 'recorder']
             bag_dir = None
-    resume = bool({**sc.mixer, **plan.node('mixer').params}.get('resume'))
+    resume = bool({**sc.mixer, **plan.node(plan.main).params}.get('resume'))
     for stale in (mixer_result_path, out / 'checkpoint.json'):  # this run's own files of an earlier run
         if stale.exists() and not (resume and stale == checkpoint):
             stale.unlink()
@@ -1047,7 +1100,8 @@ def _run(args, sc, plan, out, bag_dir, checkpoint, env) -> int:
     namespace = namespace_of(sc.name)
     settings = {'layout': args.layout, 'namespace': namespace, 'bag': bag_dir,
                 'domain_id': env.get('ROS_DOMAIN_ID'), 'domain_shared': args.domain_id is not None,
-                'nodes': {s.name: s.params for s in plan}, 'scenario_file': str(sc.path),
+                'nodes': {s.key: s.params for s in plan}, 'scenario_file': str(sc.path),
+                'plants': args.plants or 1,
                 'checkpoint': str(checkpoint)}
     t0 = time.monotonic()
     config_errors = []

@@ -13,6 +13,13 @@ the graph connected; see docs/design.md):
 * serves ``plant/reset`` (std_srvs/Trigger): the k-th reset (k = 0, 1, ...) starts block k of the
   plant stream ``EpisodeStream(seed, PLANT, stride)``, draws the start noise, resets the model
   (``episodes=[k]``), advances sim time by ``dt``, publishes /clock and the new state and answers
+  ``episode=<k> stamp_ns=<int>``;
+* serves ``plant/reset_episode`` (rcl_interfaces/srv/SetParameters, the standard service that
+  carries typed values): the same reset for a given episode, the integer parameter ``episode``
+  (and optionally ``noise_block``, default the episode): block ``noise_block`` of the plant stream,
+  ``episodes=[episode]`` for the model. A mixer that knows its episode's place in the run (a fleet
+  group, or a replay) calls this one, so the noise depends on the episode and not on how many resets
+  this plant has seen. The answer is ``results[0]``: ``successful`` and ``reason`` =
   ``episode=<k> stamp_ns=<int>``.
 
 Lockstep (``mode: lockstep``): one step per command whose header.stamp equals the current
@@ -53,7 +60,8 @@ import sys
 import time
 
 import numpy as np
-from rcl_interfaces.msg import SetParametersResult
+from rcl_interfaces.msg import ParameterType, SetParametersResult
+from rcl_interfaces.srv import SetParameters
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
 from rclpy.node import Node
@@ -79,6 +87,7 @@ STATE_TOPIC = 'plant/state'
 REWARD_TOPIC = 'plant/reward'
 COMMAND_TOPIC = 'plant/command'
 RESET_SERVICE = 'plant/reset'
+RESET_EPISODE_SERVICE = 'plant/reset_episode'
 ADMISSIBLE_TOPIC = 'plant/admissible'
 #: How a command message carries the action row, by command type (``encoding`` in plant/admissible).
 ENCODINGS = {'sensor_msgs/msg/JointState': 'position', 'geometry_msgs/msg/WrenchStamped': 'wrench.force.x'}
@@ -207,6 +216,7 @@ class SimNode(Node):
         self.command_sub = self.create_subscription(self.cmd_codec.msg_class, COMMAND_TOPIC, self._on_command,
                                                     STREAM_QOS, raw=True)
         self.reset_srv = self.create_service(Trigger, RESET_SERVICE, self._on_reset)
+        self.reset_episode_srv = self.create_service(SetParameters, RESET_EPISODE_SERVICE, self._on_reset_episode)
         self.admissible_pub.publish(String(data=self.admissible_json()))
         # one plant per topic until the first reset: the graph's publishers of plant/state, looked
         # at on a 0.1 s steady timer (a watch subscription with matched events is not used: the
@@ -310,26 +320,57 @@ class SimNode(Node):
         self.state_pub.publish(self.codec.pack(self.sec, self.nsec, row))
 
     # -- reset --------------------------------------------------------------------------------
-    def _on_reset(self, request, response):
+    def _refuses(self) -> bool:
         if self._watching and self.count_publishers(self.state_pub.topic_name) > 1:
             self._suspected_ns = 0  # no more waiting for the other's name: refuse now
             self._check_exclusive()
-        if self.refused:  # refused to run: answer nothing the mixer could take for a state
-            response.success, response.message = False, 'this plant refused to run (another plant on its topics)'
-            return response
+        return self.refused
+
+    def _reset_to(self, episode: int, block: int) -> str:
+        """Start ``episode`` from block ``block`` of the plant stream; the answer's text."""
         self._stop_watching()
-        k = self.resets
-        self.stream.start(k)
+        self.stream.start(block)
         noise = self.stream.draw(self.d0).reshape(1, self.d0)
-        states = self.plant.reset(noise, episodes=np.array([k], dtype=np.int64))
-        self.resets = k + 1
+        states = self.plant.reset(noise, episodes=np.array([episode], dtype=np.int64))
+        self.resets += 1
         self.started = True
         self.terminated = False
         self.latest = None
         self._advance()
         self._publish_state(states[0])
+        return f'episode={episode} stamp_ns={self.t_ns}'
+
+    def _on_reset(self, request, response):
+        if self._refuses():  # refused to run: answer nothing the mixer could take for a state
+            response.success, response.message = False, 'this plant refused to run (another plant on its topics)'
+            return response
+        k = self.resets
+        response.message = self._reset_to(k, k)
         response.success = True
-        response.message = f'episode={k} stamp_ns={self.t_ns}'
+        return response
+
+    def _on_reset_episode(self, request, response):
+        result = SetParametersResult(successful=False)
+        response.results = [result]
+        if self._refuses():
+            result.reason = 'this plant refused to run (another plant on its topics)'
+            return response
+        values = {}
+        for p in request.parameters:
+            if p.value.type != ParameterType.PARAMETER_INTEGER:
+                result.reason = f'parameter {p.name!r} must be an integer'
+                return response
+            values[p.name] = int(p.value.integer_value)
+        unknown = sorted(set(values) - {'episode', 'noise_block'})
+        if unknown or 'episode' not in values:
+            result.reason = f"expected the integer parameter 'episode' (and optionally 'noise_block'), got {sorted(values)}"
+            return response
+        episode, block = values['episode'], values.get('noise_block', values['episode'])
+        if episode < 0 or block < 0:
+            result.reason = f'episode and noise_block must be >= 0, got {episode}, {block}'
+            return response
+        result.reason = self._reset_to(episode, block)
+        result.successful = True
         return response
 
     # -- stepping -----------------------------------------------------------------------------
