@@ -223,11 +223,19 @@ class FleetLearner:
         Updates to make (None: until stopped).
     group_timeout : float
         Seconds of silence after which a group's plan goes to another group.
+    wait_for_groups : int
+        Hand out the first plan only once this many groups have asked (0: at once); a run that
+        starts N groups together gives each of them work from the first iteration.
     """
 
-    def __init__(self, learner, session: int, iterations: int | None = None, group_timeout: float = GROUP_TIMEOUT_S):
+    def __init__(self, learner, session: int, iterations: int | None = None, group_timeout: float = GROUP_TIMEOUT_S,
+                 wait_for_groups: int = 0):
         if group_timeout <= 0:
             raise ValueError(f'group_timeout must be > 0, got {group_timeout}')
+        if int(wait_for_groups) != wait_for_groups or wait_for_groups < 0:
+            raise ValueError(f'wait_for_groups must be a non-negative integer, got {wait_for_groups}')
+        self.wait_for_groups = int(wait_for_groups)
+        self.started = self.wait_for_groups == 0
         self.learner = learner
         self.session = int(session)
         self.iterations = iterations
@@ -300,6 +308,11 @@ class FleetLearner:
         else:
             self.holding.pop(group, None)
         self.idle.setdefault(group, now)
+        if not self.started:
+            if len(self.idle) < self.wait_for_groups:
+                return []
+            self.started = True
+            return self.assign_idle()   # every group that waited, in the order they asked
         plan = self._assign(group)
         return [plan] if plan is not None else []
 
@@ -345,6 +358,8 @@ class FleetLearner:
     def assign_idle(self) -> list:
         """Plans for the groups that asked for work and got none (after an update or a release)."""
         plans = []
+        if not self.started:
+            return plans
         for group in sorted(self.idle, key=self.idle.get):
             plan = self._assign(group)
             if plan is None:

@@ -70,6 +70,14 @@ def parse_set(items, nodes=None) -> dict:
     return out
 
 
+class _NoAliases(yaml.SafeDumper):
+    """Writes a value shared by several nodes (a fleet's groups) out in full each time: rcl's
+    parameter file parser refuses YAML anchors and aliases."""
+
+    def ignore_aliases(self, data):
+        return True
+
+
 @dataclass
 class PlannedNode:
     """One node of the graph: its name, executable, role, kind and this run's parameter overrides."""
@@ -147,7 +155,7 @@ class GraphPlan:
             params = {k: v for k, v in n.params.items() if not (isinstance(v, (list, tuple)) and not v)}
             if params:
                 doc[f'{self.namespace_of(n)}/{n.name}'] = {'ros__parameters': params}
-        return yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=1 << 16)
+        return yaml.dump(doc, Dumper=_NoAliases, sort_keys=False, default_flow_style=None, width=1 << 16)
 
     def ros_args(self, node: PlannedNode, overrides_file=None, node_name: str | None = None) -> list:
         """``--ros-args --params-file <scenario> [--params-file <overrides>] -r __ns:=... -r __node:=...``"""
@@ -259,6 +267,7 @@ def plan_fleet(sc, n_groups: int, *, namespace: str | None = None, shared: dict 
     learner_params.update({k: v for k, v in (shared or {}).items() if k in LEARNER_KEYS})
     learner_params = {k: v for k, v in learner_params.items() if v is not None}  # unset (theta): the default
     learner_params['resume'] = bool(learner_params.get('resume', False))
+    learner_params.setdefault('wait_for_groups', int(n_groups))  # all start together: all get work
     nodes = [PlannedNode('learner', 'learner', 'learner', learner_params)]
     group_mixer = {k: v for k, v in mixer_over.items() if k not in ('iterations', 'result_path', 'checkpoint_path',
                                                                      'resume')}

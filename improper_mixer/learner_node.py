@@ -5,7 +5,7 @@
 The node is a thin adapter of :class:`improper_mixer.fleet.FleetLearner` (see that module for the
 protocol and why the theta sequence does not depend on the number of groups). Its parameters are
 the learner's rows of :data:`improper_mixer.config.MIXER_PARAMETERS` (:data:`LEARNER_NODE_KEYS`,
-with the same names, defaults and checks as the mixer's) plus ``group_timeout``.
+with the same names, defaults and checks as the mixer's) plus ``group_timeout`` and ``wait_for_groups``.
 
 Topics (std_msgs/String JSON unless said otherwise; names under the node, ``/<ns>/learner/...``):
 
@@ -95,6 +95,11 @@ class LearnerNode(Node):
                 read_only=True)).value)
         if not self.group_timeout > 0:
             raise ValueError(f"parameter 'group_timeout' must be > 0, got {self.group_timeout}")
+        wait_for_groups = self.declare_parameter('wait_for_groups', 0, ParameterDescriptor(
+            description='hand out the first plan once this many groups ask for work (0: at once)',
+            read_only=True)).value
+        if not isinstance(wait_for_groups, int) or wait_for_groups < 0:
+            raise ValueError(f"parameter 'wait_for_groups' must be an integer >= 0, got {wait_for_groups!r}")
         check_known_parameters(self, argv, allow_shared=True)
         self.cfg = cfg = MixerConfig.from_params(values)
         self.names = list(cfg.controllers)
@@ -112,7 +117,7 @@ class LearnerNode(Node):
                 raise ValueError(f'cannot resume from checkpoint {cfg.checkpoint_path}: {exc}') from None
             self.get_logger().info(f'resumed from {cfg.checkpoint_path} at update {learner.iteration}')
         session = int.from_bytes(os.urandom(6), 'big')
-        self.fleet = FleetLearner(learner, session, cfg.iterations, self.group_timeout)
+        self.fleet = FleetLearner(learner, session, cfg.iterations, self.group_timeout, wait_for_groups)
         self.settings = {'controllers': self.names, 'episode_length': cfg.episode_length, 'gamma': cfg.learner.gamma,
                          'seed': cfg.learner.seed, 'dwell_ticks': cfg.dwell_ticks, 'estimator': cfg.learner.estimator}
         self.exit_code = 0

@@ -576,7 +576,8 @@ class Mixer:
             if self.plan is None:
                 self.plan = self.learner.ask()   # a fleet group: None until the learner sends one
             plan = self.plan
-            if plan is None and not self._orphaned():
+            orphaned = self._orphaned() if self.remote else False
+            if plan is None and not orphaned:
                 self._enter(Phase.IDLE)
                 return
         if plan is not None:
@@ -586,7 +587,7 @@ class Mixer:
                                DEPLOY_KEYS + self.deploy_episodes, -1)
             self.deploy_episodes += 1
             self.reset_episode = None
-        self.episode_learns = self.learning and not self.orphaned
+        self.episode_learns = self.learning and self.reset_episode is not None  # a plan of the learner's
         self.player.begin(plan)
         self.tick_stamp = -1
         self.selected = -1

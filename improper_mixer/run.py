@@ -18,7 +18,7 @@ once those are on the graph, the ``mixer``; every one with
 where DIR/overrides.yaml holds this run's overrides (the CLI flags, ``--set``, use_sim_time:=true
 for all but the plant) in one section per node named ``/<ns>/<node>`` (see
 :meth:`improper_mixer.graph_plan.GraphPlan.overrides_yaml` for why not ``-p``),
-and its output in ``DIR/logs/<node>.log``. The mixer stops by itself after ``--iterations``
+and its output in ``DIR/logs/<node>.log`` (``DIR/pids.json``: each node's PID). The mixer stops by itself after ``--iterations``
 updates; the orchestrator then stops the other processes (SIGINT, then SIGTERM, then SIGKILL, by
 process group), writes ``DIR/result.json`` and prints the final probabilities. It exits 0 when
 every node exited 0; 2 for a bad command line, scenario file, path, environment or parameter
@@ -67,7 +67,7 @@ import traceback
 
 from . import plants, scenarios
 from .estimators import ROLLOUT_ESTIMATORS
-from .files import finite_or_none
+from .files import atomic_write_json, finite_or_none
 from .graph_plan import GraphPlan, PlannedNode, coerce_like, namespace_of, parse_set, plan_fleet, plan_graph
 
 __all__ = ['main', 'build_plan', 'NodeSpec', 'parse_set', 'topic_table', 'summarize', 'overrides_yaml', 'ros_args']
@@ -612,6 +612,8 @@ class ProcessGraph:
                                                 preexec_fn=die_with_parent(os.getpid()))
         if self.watchdog is not None:
             self.watchdog.watch(self.procs[spec.key].pid)
+        # which process is which node, for whoever must signal one of them (by PID, never by name)
+        atomic_write_json(self.out / 'pids.json', {k: p.pid for k, p in self.procs.items()})
 
     def plan_groups(self) -> int:
         return len({s.group for s in self.plan if s.group})

@@ -200,6 +200,9 @@ def known_parameters(sc: Scenario, node: str, params: dict | None = None) -> set
     is declaring them.) Raises ValueError when the plant or kind is not registered.
     """
     known = set(ROS_NODE_PARAMETERS)
+    if node == 'learner':  # a fleet's learner node (improper_mixer.learner_node)
+        from .graph_plan import LEARNER_KEYS
+        return known | set(LEARNER_KEYS) | {'group_timeout', 'wait_for_groups'}
     if node == 'mixer':
         known |= set(MIXER_DEFAULTS)
         for n in sc.controller_names:
@@ -293,7 +296,8 @@ def check_overrides(sc: Scenario, sets: dict, skip=('recorder',)) -> None:
                     raise unknown_key_error('in --set all.* (no node takes it)', k, every)
             continue
         if node not in known:
-            base = sc.plant if node == 'plant' else dict(sc.controllers).get(node, {}) if node != 'mixer' else None
+            base = sc.plant if node == 'plant' else dict(sc.controllers).get(node, {}) \
+                if node not in ('mixer', 'learner') else None
             known[node] = known_parameters(sc, node, None if base is None else {**base, **values})
         for k in values:
             if k not in known[node] and not _is_ros_extra(k):

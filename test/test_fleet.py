@@ -237,3 +237,53 @@ def test_floats_survive_the_wire_exactly():
     res = fleet.EpisodeResult('/g', (1, 0, 0, 0), float(x[0]), np.zeros(1000, int), x, np.ones(1000, bool), None, 1000)
     back = fleet.read_result(fleet.result_message(res), 2, 1000)
     assert np.array_equal(back.rewards, x) and back.ret == x[0]
+
+
+def test_the_first_plans_wait_for_the_groups_a_run_starts():
+    exp = Experiment('queues-equal', estimator='score', episodes=4, learning_rate=0.05, episode_length=10)
+    fl = fleet.FleetLearner(exp.learner(0), session=1, iterations=1, wait_for_groups=3)
+    assert fl.on_status('/a', True, None, 0) == [] and fl.on_status('/b', True, None, 0) == []
+    plans = fl.on_status('/c', True, None, 0)
+    assert [(p.group, p.index) for p in plans] == [('/a', 0), ('/b', 1), ('/c', 2)]
+    assert [p.index for p in fl.on_status('/late', True, None, 0)] == [3]   # a late joiner gets work
+
+
+class _Out:
+    """The mixer's effects, recorded (no ROS)."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __getattr__(self, name):
+        return lambda *a, **k: self.calls.append((name, a))
+
+
+def test_a_group_whose_learner_goes_silent_mixes_with_the_last_theta_and_says_so():
+    from improper_mixer.config import MIXER_DEFAULTS, MixerConfig
+    from improper_mixer.mixer import Mixer, Phase
+    now = [0]
+    cfg = MixerConfig.from_params({**MIXER_DEFAULTS, 'controllers': ['a', 'b'], 'fleet_learner': '/ns/learner',
+                                   'learner_timeout': 2.0, 'episode_length': 3})
+    sent = []
+    client = fleet.FleetClient('/ns/g/mixer', 2, sent.append, sent.append, lambda: now[0], 2.0)
+    out = _Out()
+    mixer = Mixer(cfg, client, out, lambda: now[0], lambda: now[0])
+    mixer.start()
+    assert mixer.phase is Phase.IDLE and json.loads(sent[-1])['idle']      # no plan yet: it asks
+    client.on_theta({'session': 3, 'iteration': 2, 'finished': False, 'theta': [0.0, 2.0],
+                     'probabilities': [0.1, 0.9], 'mean_return': 1.0, 'episodes': 4})
+    now[0] += 1 * S
+    mixer.on_timer()
+    assert mixer.phase is Phase.IDLE                                        # heard 1 s ago: waits
+    now[0] += 2 * S
+    mixer.on_timer()                                                        # 3 s of silence: orphaned
+    assert mixer.orphaned and mixer.phase is Phase.RESETTING and not mixer.episode_learns
+    assert mixer.player.plan.probabilities.tolist() == [0.1, 0.9]           # the last theta's mixture
+    assert any(c[0] == 'log' and 'mixing with its last theta' in c[1][1] for c in out.calls)
+    learner_row = [r for r in mixer.diagnostics() if r[0] == 'mixer: learner'][0]
+    assert learner_row[1] == 1 and 'orphaned' in learner_row[2]            # WARN, and says why
+    # the learner is back with a plan: the next episode learns again
+    client.on_plan(fleet.FleetPlan('/ns/g/mixer', 3, 2, 0, 0, 40, 40, (0.0, 2.0), (0.1, 0.9)))
+    mixer.phase = Phase.RUNNING
+    mixer._end_episode()
+    assert not mixer.orphaned and mixer.episode_learns and mixer.reset_episode == 40

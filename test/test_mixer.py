@@ -96,7 +96,7 @@ class World:
         self.effects.append(('resend', payload, stamp))
         self.queue.append(('command', stamp, payload))
 
-    def call_reset(self, request):
+    def call_reset(self, request, episode=None):
         self.effects.append(('reset', request))
         self.queue.append(('reset', request))
 
