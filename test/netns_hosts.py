@@ -21,7 +21,7 @@ of several agents or test workers never collide, and a run killed before its tea
 namespaces and deletes them, on success, failure and KeyboardInterrupt alike (and at interpreter
 exit as a last resort).
 
-Usage::
+Usage (or the :func:`netns_hosts` fixture: ``from netns_hosts import netns_hosts`` in a test module)::
 
     with NetnsHosts(3, domain) as hosts:
         talker = hosts.popen(0, [sys.executable, 'talker.py'], stdout=subprocess.PIPE)
@@ -41,6 +41,8 @@ import signal
 import subprocess
 import time
 from typing import Iterable, Mapping, Sequence
+
+import pytest
 
 PREFIX = 'imxnet'
 HOST_IF = 'veth0'
@@ -112,7 +114,6 @@ def require_netns() -> None:
     """``pytest.skip`` with the reason when :func:`netns_unavailable_reason` says these hosts cannot be made."""
     reason = netns_unavailable_reason()
     if reason is not None:
-        import pytest
         pytest.skip(reason)
 
 
@@ -192,6 +193,12 @@ class NetnsHosts:
         shared memory so that host-to-host traffic really crosses the veths.
     home : str, optional
         HOME for the processes (rclpy needs one for its log directory); default the caller's HOME.
+    multicast : bool
+        Whether the bridge carries multicast. With False its ports flood no multicast
+        (``mcast_flood off``) and hosts get no multicast route, as on a network that drops
+        multicast: peers then find each other only through unicast (``ROS_STATIC_PEERS`` or a
+        Fast DDS discovery server, ``ROS_DISCOVERY_SERVER``). A route alone would not do: Fast DDS
+        sends multicast with the outgoing interface set on the socket.
 
     Attributes
     ----------
@@ -203,7 +210,8 @@ class NetnsHosts:
         Host ``i``'s IPv4 address (no prefix length).
     """
 
-    def __init__(self, count: int, domain: int, *, transports: str = 'UDPv4', home: str | None = None):
+    def __init__(self, count: int, domain: int, *, transports: str = 'UDPv4', home: str | None = None,
+                 multicast: bool = True):
         if not isinstance(count, int) or not 1 <= count <= 250:
             raise ValueError(f'count must be an int in 1..250, got {count!r}')
         if not isinstance(domain, int) or not 0 <= domain <= 232:
@@ -211,6 +219,7 @@ class NetnsHosts:
         self.count = count
         self.domain = domain
         self.transports = transports
+        self.multicast = bool(multicast)
         self.home = home or os.environ.get('HOME') or os.getcwd()
         seq = next(_SEQUENCE)
         stem = f'{PREFIX}{os.getpid()}-{seq}'
@@ -259,11 +268,14 @@ class NetnsHosts:
             # Both ends are created directly in their namespaces: nothing appears in the root one.
             _ip(*br, 'link', 'add', port, 'type', 'veth', 'peer', 'name', HOST_IF, 'netns', host)
             _ip(*br, 'link', 'set', port, 'master', BRIDGE_IF, 'up')
+            if not self.multicast:
+                _ip(*br, 'link', 'set', port, 'type', 'bridge_slave', 'mcast_flood', 'off')
             hn = ('-n', host)
             _ip(*hn, 'link', 'set', 'lo', 'up')
             _ip(*hn, 'addr', 'add', f'{self.addresses[i]}/24', 'dev', HOST_IF)
             _ip(*hn, 'link', 'set', HOST_IF, 'up')
-            _ip(*hn, 'route', 'add', MULTICAST_NET, 'dev', HOST_IF)
+            if self.multicast:
+                _ip(*hn, 'route', 'add', MULTICAST_NET, 'dev', HOST_IF)
 
     def close(self) -> None:
         """Stop every process started here (SIGINT, then SIGKILL), kill leftovers inside, delete the namespaces."""
@@ -278,7 +290,11 @@ class NetnsHosts:
 
     # -- processes ---------------------------------------------------------------------------
     def host_env(self, env_extra: Mapping[str, str] | None = None) -> dict[str, str]:
-        """The variables a host process gets on top of the caller's environment (PATH, PYTHONPATH, AMENT_PREFIX_PATH...)."""
+        """The variables a host process gets on top of the caller's environment (PATH, PYTHONPATH...).
+
+        Discovery range SUBNET (the host's /24, as on a LAN), the domain, UDPv4-only Fast DDS,
+        no static peers, HOME; ``env_extra`` overrides any of them.
+        """
         env = {
             'ROS_DOMAIN_ID': str(self.domain),
             'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET',
@@ -402,3 +418,26 @@ def _peer_namespace(host: str, link: dict) -> str | None:
         if ns.get('nsid') == nsid:
             return ns.get('name')
     return None
+
+
+@pytest.fixture
+def netns_hosts():
+    """Factory fixture: ``netns_hosts(count, domain, **options)`` returns an open :class:`NetnsHosts`.
+
+    Skips the test when network namespaces are unavailable; every host set it made is torn down
+    after the test, whatever its outcome.
+    """
+    require_netns()
+    made: list[NetnsHosts] = []
+
+    def make(count: int, domain: int, **options) -> NetnsHosts:
+        hosts = NetnsHosts(count, domain, **options)
+        made.append(hosts)
+        hosts.open()
+        return hosts
+
+    try:
+        yield make
+    finally:
+        for hosts in reversed(made):
+            hosts.close()

@@ -7,7 +7,8 @@ would leave them near zero). Meanwhile an rclpy listener in the machine's own (r
 on the same domain and topic with LOCALHOST discovery, hears a control talker of the root
 namespace but nothing from the hosts and sees none of their publishers. The structural leakage
 checks hold, and every namespace is gone afterwards: after success, after an exception inside the
-``with``, and (cleaned by the next run) after the owning process was SIGKILLed.
+``with``, and (cleaned by the next run) after the owning process was SIGKILLed. On a bridge that
+drops multicast, a Fast DDS discovery server or ROS_STATIC_PEERS connects the hosts instead.
 
 Needs root and ``ip netns``; skipped with the reason otherwise.
 """
@@ -24,8 +25,8 @@ import time
 import pytest
 
 from conftest import ROOT, fresh_domain
-from netns_hosts import (NetnsHosts, clean_stale, list_netns, netns_unavailable_reason,
-                         require_netns)
+from netns_hosts import (NetnsHosts, clean_stale, list_netns, netns_hosts,  # noqa: F401 (fixture)
+                         netns_unavailable_reason, require_netns)
 
 SIZE = 8000          # payload characters per message: > MTU, so each message is several fragments
 WANT = 40            # well-formed messages each host listener must hear
@@ -60,9 +61,13 @@ TALKER = textwrap.dedent('''
 ''')
 
 LISTENER = textwrap.dedent('''
-    """Hear `want` messages 'seq:<n>:' + 'x' * size (n increasing) on topic, print 'done', exit 0; exit 3 on any other."""
+    """Hear `want` messages 'seq:<n>:' + 'x' * size (n increasing) on topic, print 'done', exit 0; exit 3 on any other.
+
+    Stopped by SIGINT before that, it prints 'stopped <count>' and exits 0.
+    """
     import sys
     import rclpy
+    from rclpy.executors import ExternalShutdownException
     from std_msgs.msg import String
 
     topic, want, size, name = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
@@ -81,8 +86,12 @@ LISTENER = textwrap.dedent('''
         state['count'] += 1
 
     node.create_subscription(String, topic, heard, 10)
-    while rclpy.ok() and state['count'] < want and state['bad'] is None:
-        rclpy.spin_once(node, timeout_sec=0.1)
+    try:
+        while rclpy.ok() and state['count'] < want and state['bad'] is None:
+            rclpy.spin_once(node, timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):   # stopped before `want`: say how many
+        print(f'stopped {state["count"]}', flush=True)
+        sys.exit(0)
     if state['bad'] is not None:
         print(f'bad message {state["bad"]!r}', flush=True)
         sys.exit(3)
@@ -136,6 +145,17 @@ class RootListener:
     def node_names(self) -> set[str]:
         return {name for name, _ns in self.node.get_node_names_and_namespaces()}
 
+    def wait_for_node(self, name: str, deadline: float) -> set[str]:
+        """The graph's node names once ``name`` is among them, or at ``deadline``.
+
+        rmw learns node names from its discovery-info topic, later than DDS matches endpoints.
+        """
+        while True:
+            names = self.node_names()
+            if name in names or time.monotonic() > deadline:
+                return names
+            time.sleep(0.05)
+
     def close(self):
         self.rclpy.try_shutdown(context=self.ctx)
         self.thread.join(5.0)
@@ -168,8 +188,8 @@ def test_dds_between_hosts_crosses_the_veths_and_nothing_leaks(scripts):
                                        stderr=subprocess.STDOUT, text=True, stdin=subprocess.DEVNULL,
                                        start_new_session=True)
             run = dict(stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-            listeners = [hosts.popen(i, [sys.executable, listener_py, topic, str(WANT), str(SIZE), f'netns_listener{i}'],
-                                     **run) for i in (1, 2)]
+            listeners = [hosts.popen(i, [sys.executable, listener_py, topic, str(WANT), str(SIZE),
+                                         f'netns_listener{i}'], **run) for i in (1, 2)]
             talker = hosts.popen(0, [sys.executable, talker_py, topic, 'seq', str(SIZE), str(PERIOD), 'netns_talker'],
                                  **run)
             deadline = time.monotonic() + DEADLINE
@@ -177,7 +197,7 @@ def test_dds_between_hosts_crosses_the_veths_and_nothing_leaks(scripts):
             after = [hosts.counters(i) for i in range(3)]
             assert root.control_heard.wait(max(0.1, deadline - time.monotonic())), \
                 'the root listener heard not even the root control talker: its silence would prove nothing'
-            root_nodes = root.node_names()
+            root_nodes = root.wait_for_node('root_control', deadline)
             root_publishers = root.node.count_publishers(topic)
             problems = hosts.leakage_problems()
             talker_code = hosts.stop(talker)
@@ -208,6 +228,47 @@ def test_dds_between_hosts_crosses_the_veths_and_nothing_leaks(scripts):
         root.close()
     assert control.returncode == 0, control.stdout.read()
     assert not set(names) & set(list_netns()), 'namespaces left behind'
+
+
+@pytest.mark.parametrize('discovery', ['server', 'static_peers'])
+def test_unicast_discovery_when_the_network_drops_multicast(scripts, discovery, netns_hosts):
+    """Peers find each other through a Fast DDS discovery server or ROS_STATIC_PEERS alone.
+
+    The bridge floods no multicast, so plain SUBNET discovery cannot work: a listener on host 0
+    with neither setting, running while host 2 hears everything, hears nothing.
+    """
+    talker_py, listener_py = scripts
+    topic = '/netns_unicast'
+    hosts = netns_hosts(3, fresh_domain(), multicast=False)
+    run = dict(stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    server = None
+    if discovery == 'server':
+        # The discovery server of the Fast DDS wheels, on host 0 (`fastdds discovery`, default port 11811).
+        server = hosts.popen(0, ['fastdds', 'discovery', '-i', '0', '-l', hosts.addresses[0], '-p', '11811'],
+                             **run)
+        talker_env = listener_env = {'ROS_DISCOVERY_SERVER': f'{hosts.addresses[0]}:11811'}
+    else:
+        talker_env = {'ROS_STATIC_PEERS': hosts.addresses[2]}
+        listener_env = {'ROS_STATIC_PEERS': hosts.addresses[1]}
+    deaf = hosts.popen(0, [sys.executable, listener_py, topic, str(WANT), '100', 'multicast_only_listener'],
+                       **run)
+    listener = hosts.popen(2, [sys.executable, listener_py, topic, str(WANT), '100', 'unicast_listener'],
+                           env_extra=listener_env, **run)
+    talker = hosts.popen(1, [sys.executable, talker_py, topic, 'seq', '100', str(PERIOD), 'unicast_talker'],
+                         env_extra=talker_env, **run)
+    out = _communicate(listener, time.monotonic() + DEADLINE)
+    deaf_code = hosts.stop(deaf)
+    deaf_out = deaf.stdout.read()
+    talker_code = hosts.stop(talker)
+    assert out is not None, f'no {WANT} messages through {discovery} discovery in {DEADLINE} s'
+    assert listener.returncode == 0 and out.strip().endswith(f'done {WANT}'), out
+    assert talker_code == 0
+    assert deaf_code == 0 and deaf_out.strip().endswith('stopped 0'), deaf_out
+    if server is not None:
+        assert server.poll() is None, 'the discovery server died'
+        hosts.stop(server)
+        assert 'Server is running' in server.stdout.read()
+    assert hosts.leakage_problems() == []
 
 
 def test_teardown_after_an_exception_stops_processes_and_deletes_namespaces():
