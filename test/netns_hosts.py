@@ -179,6 +179,30 @@ def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int:
     return proc.returncode
 
 
+def stop_processes(procs: Sequence[subprocess.Popen], timeout: float = 10.0) -> list[int]:
+    """:func:`stop_process` for several at once: SIGINT to all, one shared ``timeout``, then SIGKILL; exit codes."""
+    for proc in procs:
+        if proc.poll() is None:
+            try:
+                os.killpg(proc.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+    deadline = time.monotonic() + timeout
+    for proc in procs:
+        try:
+            proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            pass
+    for proc in procs:
+        if proc.poll() is None:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait(5.0)
+    return [proc.returncode for proc in procs]
+
+
 class NetnsHosts:
     """K hosts (network namespaces) on a private bridge of their own, for DDS across "machines".
 
@@ -282,8 +306,7 @@ class NetnsHosts:
         if self._closed:
             return
         self._closed = True
-        for proc in self._procs:
-            stop_process(proc, timeout=5.0)
+        stop_processes(self._procs, timeout=5.0)
         _delete_netns(self._made)
         self._made = []
         atexit.unregister(self.close)

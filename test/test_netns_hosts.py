@@ -232,7 +232,7 @@ def test_dds_between_hosts_crosses_the_veths_and_nothing_leaks(scripts):
 
 @pytest.mark.parametrize('discovery', ['server', 'static_peers'])
 def test_unicast_discovery_when_the_network_drops_multicast(scripts, discovery, netns_hosts):
-    """Peers find each other through a Fast DDS discovery server or ROS_STATIC_PEERS alone.
+    """Peers find each other through a Fast DDS discovery server, or ROS_STATIC_PEERS on one side alone.
 
     The bridge floods no multicast, so plain SUBNET discovery cannot work: a listener on host 0
     with neither setting, running while host 2 hears everything, hears nothing.
@@ -248,8 +248,9 @@ def test_unicast_discovery_when_the_network_drops_multicast(scripts, discovery, 
                              **run)
         talker_env = listener_env = {'ROS_DISCOVERY_SERVER': f'{hosts.addresses[0]}:11811'}
     else:
-        talker_env = {'ROS_STATIC_PEERS': hosts.addresses[2]}
-        listener_env = {'ROS_STATIC_PEERS': hosts.addresses[1]}
+        # scripts/env.sh's LOCALHOST range kept, and only the talker names the listener's host.
+        talker_env = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'ROS_STATIC_PEERS': hosts.addresses[2]}
+        listener_env = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
     deaf = hosts.popen(0, [sys.executable, listener_py, topic, str(WANT), '100', 'multicast_only_listener'],
                        **run)
     listener = hosts.popen(2, [sys.executable, listener_py, topic, str(WANT), '100', 'unicast_listener'],
@@ -271,14 +272,15 @@ def test_unicast_discovery_when_the_network_drops_multicast(scripts, discovery, 
     assert hosts.leakage_problems() == []
 
 
-def test_teardown_after_an_exception_stops_processes_and_deletes_namespaces():
+@pytest.mark.parametrize('error', [RuntimeError, KeyboardInterrupt])
+def test_teardown_after_an_exception_stops_processes_and_deletes_namespaces(error):
     require_netns()
-    with pytest.raises(RuntimeError, match='inside the with'):
+    with pytest.raises(error, match='inside the with'):
         with NetnsHosts(2, fresh_domain()) as hosts:
             names = [*hosts.names, hosts.bridge]
             sleeper = hosts.popen(1, ['sleep', '60'])
             assert sleeper.poll() is None
-            raise RuntimeError('inside the with')
+            raise error('inside the with')
     assert sleeper.returncode is not None, 'the process started in a host outlived the teardown'
     assert not set(names) & set(list_netns())
 
