@@ -10,10 +10,12 @@ owns.
 
 Processes started with :meth:`NetnsHosts.popen` run under ``ip netns exec <host>`` with
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` (discovery on the host's subnet, as on a real LAN) and
-``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``: processes of one kernel share ``/dev/shm`` across network
-namespaces, and Fast DDS's default transports (shared memory + UDPv4) would let same-kernel
-participants carry data through shared memory instead of the veths. UDPv4 alone makes every byte
-between hosts cross the veths, where :meth:`NetnsHosts.counters` reads it.
+``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``. Processes of one kernel share ``/dev/shm`` across network
+namespaces, and Fast DDS's default transports (shared memory + UDPv4) use shared memory with any
+peer whose host id equals its own; that id is a 16-bit hash of the IPv4 addresses a process sees,
+so distinct host addresses normally keep the hosts apart, but a hash collision would carry data
+around the veths. UDPv4 alone makes every byte between hosts cross the veths, where
+:meth:`NetnsHosts.counters` reads it.
 
 Namespace names carry the creating process's pid (``imxnet<pid>-<seq>-h<i>``, ``...-br``), so runs
 of several agents or test workers never collide, and a run killed before its teardown is recognised
@@ -50,7 +52,6 @@ BRIDGE_IF = 'br0'
 MULTICAST_NET = '224.0.0.0/4'
 SUBNET_BASE = '10.213'
 
-_STALE_NAME = re.compile(rf'^{PREFIX}(\d+)-')
 _SEQUENCE = itertools.count()
 _availability: str | None | bool = False   # False: not probed yet; None: available; str: why not
 
@@ -85,7 +86,8 @@ def netns_unavailable_reason() -> str | None:
     """Why these hosts cannot be made here (not root, no ``ip``, no netns/veth/bridge), or None.
 
     Probed once per process by making and deleting a throwaway namespace holding a veth pair and a
-    bridge: what :class:`NetnsHosts` needs, so a "yes" here means its setup errors are real bugs.
+    bridge, what :class:`NetnsHosts` needs: when this returns None, a setup error of
+    :class:`NetnsHosts` is a real failure, not a missing capability.
     """
     global _availability
     if _availability is not False:
@@ -118,6 +120,7 @@ def require_netns() -> None:
 
 
 def _pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists (the owner test of a namespace name)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -138,6 +141,8 @@ def _kill_pids_in(namespace: str) -> None:
 
 
 def _delete_netns(names: Iterable[str]) -> None:
+    """Kill what still runs inside each namespace, then delete them (missing ones are ignored)."""
+    names = list(names)
     for name in names:
         _kill_pids_in(name)
     for name in names:
@@ -160,8 +165,9 @@ def clean_stale(prefix: str = PREFIX) -> list[str]:
 def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int:
     """Stop ``proc`` by its PID: SIGINT to its process group, SIGKILL after ``timeout`` s; its exit code.
 
-    ``ip netns exec`` and ``env`` exec the command, so the PID is the command's own; :meth:`NetnsHosts.popen`
-    starts it in a session of its own, so the group holds it and its children only.
+    ``ip netns exec`` and ``env`` exec the command, so the PID is the command's own;
+    :meth:`NetnsHosts.popen` starts it in a session of its own, so the group holds it and its
+    children only.
     """
     if proc.poll() is None:
         try:

@@ -5,7 +5,8 @@ discovery range SUBNET and Fast DDS on UDPv4 only. The veth byte counters must g
 the payload each host sent or received (a shared-memory shortcut between processes of one kernel
 would leave them near zero). Meanwhile an rclpy listener in the machine's own (root) namespace,
 on the same domain and topic with LOCALHOST discovery, hears a control talker of the root
-namespace but nothing from the hosts and sees none of their publishers. The structural leakage
+namespace but nothing from the hosts and sees none of their publishers, while the host listeners
+fail on any message but the host talker's (so the control never reaches them). The structural leakage
 checks hold, and every namespace is gone afterwards: after success, after an exception inside the
 ``with``, and (cleaned by the next run) after the owning process was SIGKILLed. On a bridge that
 drops multicast, a Fast DDS discovery server or ROS_STATIC_PEERS connects the hosts instead.
