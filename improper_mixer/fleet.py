@@ -197,8 +197,9 @@ def read_theta(text: str) -> dict:
     return d
 
 
-def status_message(group: str, idle: bool, done) -> str:
-    return json.dumps({'group': group, 'idle': bool(idle), 'done': None if done is None else list(done)})
+def status_message(group: str, idle: bool, done, paused: bool = False) -> str:
+    return json.dumps({'group': group, 'idle': bool(idle), 'done': None if done is None else list(done),
+                       'paused': bool(paused)})
 
 
 def read_status(text: str) -> dict:
@@ -249,6 +250,7 @@ class FleetLearner:
         self.holding: dict = {}      # group -> index it plays
         self.idle: dict = {}         # group -> steady ns it asked for work (kept in order)
         self.last_seen: dict = {}    # group -> steady ns of its last status or result
+        self.paused_since: dict = {}  # group -> steady ns since which it says it is paused (locked, stalled)
         self.ignored = 0
         self.reassigned = 0
         self.episodes_in = 0
@@ -293,10 +295,14 @@ class FleetLearner:
         return index
 
     # -- events -------------------------------------------------------------------------------
-    def on_status(self, group: str, idle: bool, done, now: int) -> list:
-        """A group's status (``done``: the ident of the last plan it finished, or None); returns
-        the plans to send ([] or one)."""
+    def on_status(self, group: str, idle: bool, done, now: int, paused: bool = False) -> list:
+        """A group's status (``done``: the ident of the last plan it finished, or None; ``paused``:
+        it is locked, stalled or paused, and its plan waits); returns the plans to send ([] or one)."""
         self.last_seen[group] = now
+        if paused:
+            self.paused_since.setdefault(group, now)
+        else:
+            self.paused_since.pop(group, None)
         if not idle:
             return []
         held = self.holding.get(group)
@@ -368,14 +374,19 @@ class FleetLearner:
         return plans
 
     def on_timer(self, now: int) -> list:
-        """Groups silent for group_timeout: their plans are released. Returns [(group, index or None)]."""
+        """Groups silent for group_timeout lose their plans and are forgotten; groups paused (an
+        emergency lock, no live controller) for that long lose their plans, which must not hold
+        up the update (what they play later is ignored). Returns [(group, index or None, why)]."""
         gone = []
         for group, seen in list(self.last_seen.items()):
             if now - seen > self.group_timeout_ns:
                 index = self._release(group)
                 self.idle.pop(group, None)
+                self.paused_since.pop(group, None)
                 del self.last_seen[group]
-                gone.append((group, index))
+                gone.append((group, index, 'silent'))
+            elif now - self.paused_since.get(group, now) > self.group_timeout_ns and group in self.holding:
+                gone.append((group, self._release(group), 'paused'))
         return gone
 
     def live_groups(self) -> list:
@@ -463,9 +474,10 @@ class FleetClient:
         """Heard from the learner before, but not for learner_timeout."""
         return self.last_heard is not None and self.clock() - self.last_heard > self.learner_timeout_ns
 
-    def status(self) -> str:
-        """Idle (no plan under way: a request for work) or busy, and the last plan finished."""
-        return status_message(self.group, self.current is None and self.offered is None, self.last_done)
+    def status(self, paused: bool = False) -> str:
+        """Idle (no plan under way: a request for work) or busy, the last plan finished, and
+        whether the mixer is paused (locked, stalled)."""
+        return status_message(self.group, self.current is None and self.offered is None, self.last_done, paused)
 
     # -- what the node feeds in ---------------------------------------------------------------
     def on_plan(self, plan: FleetPlan) -> bool:

@@ -21,6 +21,7 @@ from rclpy.clock import Clock, ClockType
 from std_msgs.msg import String
 
 from .fleet import STATUS_PERIOD_S, FleetClient, read_plan, read_theta
+from .mixer import Phase
 from .ros_util import LATCHED_QOS, STREAM_QOS
 
 __all__ = ['FleetLink']
@@ -77,5 +78,10 @@ class FleetLink:
             self.mixer.on_plan()
 
     def _on_status_timer(self) -> None:
-        if not self.mixer.done:
-            self.pub_status.publish(String(data=self.client.status()))
+        # nothing before the mixer has started (a group still waiting for its own graph must not
+        # be given work it cannot play) or after it has ended
+        phase = self.mixer.phase
+        if phase is Phase.WAITING or self.mixer.done:
+            return
+        paused = phase in (Phase.LOCKED, Phase.STALLED, Phase.PAUSED)
+        self.pub_status.publish(String(data=self.client.status(paused)))

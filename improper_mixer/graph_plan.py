@@ -168,11 +168,16 @@ class GraphPlan:
         return args
 
     def launch_nodes(self) -> list:
-        """``[{name, executable, namespace, params_file, use_sim_time}]`` for launch_ros ``Node``s."""
-        return [{'name': n.name, 'executable': n.executable, 'namespace': self.namespace_of(n).lstrip('/'),
-                 'params_file': str(self.scenario.path), 'use_sim_time': n.use_sim_time,
-                 'parameters': {k: v for k, v in n.params.items() if not (isinstance(v, (list, tuple)) and not v)},
-                 'remappings': list(n.remaps)} for n in self.nodes]
+        """``[{name, executable, namespace, params_file, use_sim_time}]`` for launch_ros ``Node``s (a fleet's: also ``parameters`` and ``remappings``)."""
+        rows = []
+        for n in self.nodes:
+            row = {'name': n.name, 'executable': n.executable, 'namespace': self.namespace_of(n).lstrip('/'),
+                   'params_file': str(self.scenario.path), 'use_sim_time': n.use_sim_time}
+            if self.fleet:  # a fleet's nodes also carry their plan's parameters and remappings
+                row['parameters'] = {k: v for k, v in n.params.items() if not (isinstance(v, (list, tuple)) and not v)}
+                row['remappings'] = list(n.remaps)
+            rows.append(row)
+        return rows
 
 
 def plan_graph(sc, *, namespace: str | None = None, shared: dict | None = None, node_params: dict | None = None,

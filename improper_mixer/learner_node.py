@@ -154,7 +154,8 @@ class LearnerNode(Node):
         if d['group'] not in self._groups_seen:
             self._groups_seen.add(d['group'])
             self._log('info', f'group {d["group"]} joined ({len(self._groups_seen)} so far)')
-        self._send(self.fleet.on_status(d['group'], d['idle'], d.get('done'), time.monotonic_ns()))
+        self._send(self.fleet.on_status(d['group'], d['idle'], d.get('done'), time.monotonic_ns(),
+                                        bool(d.get('paused', False))))
 
     def _on_result(self, msg):
         if self.done.done():
@@ -183,6 +184,9 @@ class LearnerNode(Node):
 
     def _updated(self, record):
         cfg = self.cfg
+        if cfg.checkpoint_path:  # first: a logged update is a saved one
+            atomic_write_json(cfg.checkpoint_path, {'learner': self.fleet.learner.state_dict(), 'episodes': self.episodes,
+                                                    'ticks': self.ticks, 'controllers': self.names})
         probs = self.fleet.learner.probabilities
         self._log('info', f'update {record.iteration}: probabilities {[round(float(p), 3) for p in probs]} '
                           f'mean return {record.mean_return:.3f} ({len(self.fleet.live_groups())} groups)')
@@ -193,9 +197,6 @@ class LearnerNode(Node):
                                    float(self.ticks)])
         msg.header.stamp = self.get_clock().now().to_msg()
         self.pub_progress.publish(msg)
-        if cfg.checkpoint_path:
-            atomic_write_json(cfg.checkpoint_path, {'learner': self.fleet.learner.state_dict(), 'episodes': self.episodes,
-                                                    'ticks': self.ticks, 'controllers': self.names})
         if self.fleet.finished:
             self._finish()
 
@@ -215,10 +216,14 @@ class LearnerNode(Node):
 
     def _on_timer(self):
         now = time.monotonic_ns()
-        for group, index in self.fleet.on_timer(now):
-            self._groups_seen.discard(group)
-            self._log('warn', f'group {group} sent nothing for {self.group_timeout} s'
-                              + (f': its plan {index} goes to another group' if index is not None else ''))
+        for group, index, why in self.fleet.on_timer(now):
+            if why == 'silent':
+                self._groups_seen.discard(group)
+                self._log('warn', f'group {group} sent nothing for {self.group_timeout} s'
+                                  + (f': its plan {index} goes to another group' if index is not None else ''))
+            else:
+                self._log('warn', f'group {group} has been paused (locked or stalled) for {self.group_timeout} s: '
+                                  f'its plan {index} goes to another group')
         self._send(self.fleet.assign_idle())
         self._publish_theta()
         self._publish_diagnostics()

@@ -71,7 +71,7 @@ def run_fleet(exp, iterations, n_groups, order_seed, kill=None):
                 if other not in dead:
                     fl.last_seen[other] = now
             gone = fl.on_timer(now)
-            assert gone == [(g, plan.index)]
+            assert gone == [(g, plan.index, 'silent')]
             inflight += [(h, p) for p in fl.assign_idle() for h in [p.group]]
             continue
         played[g] += 1
@@ -131,7 +131,7 @@ def test_late_result_of_a_reassigned_plan_is_ignored():
     [a] = fl.on_status('/a', True, None, 0)
     fl.on_status('/b', True, None, 0)
     fl.last_seen['/b'] = 3 * S
-    assert fl.on_timer(3 * S) == [('/a', 0)]
+    assert fl.on_timer(3 * S) == [('/a', 0, 'silent')]
     [c] = fl.on_status('/c', True, None, 3 * S)
     assert (c.index, c.attempt) == (0, 1)
     accepted, _, _, why = fl.on_result(_result(exp, a), 3 * S)   # /a was only slow
@@ -287,3 +287,29 @@ def test_a_group_whose_learner_goes_silent_mixes_with_the_last_theta_and_says_so
     mixer.phase = Phase.RUNNING
     mixer._end_episode()
     assert not mixer.orphaned and mixer.episode_learns and mixer.reset_episode == 40
+
+
+@pytest.mark.parametrize('params,match', [
+    ({'fleet_learner': 'learner'}, 'fully qualified node name'),
+    ({'fleet_learner': '/ns/learner/'}, 'fully qualified node name'),
+    ({'fleet_learner': '/ns/1learner'}, 'fully qualified node name'),
+    ({'fleet_learner': '/ns/learner', 'checkpoint_path': '/tmp/c.json'}, 'keeps no learner state'),
+    ({'learner_timeout': 0.0}, "'learner_timeout' must be > 0"),
+])
+def test_fleet_parameters_are_checked(params, match):
+    from improper_mixer.config import MIXER_DEFAULTS, MixerConfig
+    with pytest.raises(ValueError, match=match):
+        MixerConfig.from_params({**MIXER_DEFAULTS, 'controllers': ['a', 'b'], **params})
+
+
+def test_a_group_paused_too_long_gives_its_plan_back_but_stays_a_group():
+    exp, fl = _learner()
+    [a] = fl.on_status('/a', True, None, 0)
+    assert fl.on_status('/a', False, None, 1 * S, paused=True) == []     # locked: its plan waits
+    assert fl.on_timer(2 * S) == []                                       # not for long yet
+    fl.on_status('/a', False, None, 3 * S, paused=True)
+    assert fl.on_timer(int(3.5 * S)) == [('/a', 0, 'paused')]
+    assert '/a' in fl.live_groups()
+    [b] = fl.on_status('/b', True, None, 4 * S)
+    assert (b.index, b.attempt) == (0, 1)
+    assert not fl.on_result(_result(exp, a), 5 * S)[0]                    # played after the unlock: ignored

@@ -24,10 +24,11 @@ CASES = {  # id: (FAITHFUL case, groups)
 }
 
 
-def fleet_cmd(install_exe, case, groups, iterations, out, *extra):
+def fleet_cmd(install_exe, case, groups, iterations, out, *extra, bag=None):
     scenario, _, flags, _ = FAITHFUL[case]
     return [install_exe('improper-mixer-run'), scenario, '--plants', str(groups), '--iterations', str(iterations),
-            '--no-bag', '--no-evaluate', '--out', str(out), '--timeout', '150', *flags, *extra]
+            *(['--bag', str(bag)] if bag else ['--no-bag']), '--no-evaluate', '--out', str(out), '--timeout', '150',
+            *flags, *extra]
 
 
 def expected(case, iterations):
@@ -43,8 +44,9 @@ def group_results(out):
 def test_fleet_theta_sequence_is_the_offline_one(install_exe, tmp_path, name):
     case, groups = CASES[name]
     iterations = 2
-    proc = subprocess.run(fleet_cmd(install_exe, case, groups, iterations, tmp_path), capture_output=True, text=True,
-                          timeout=180)
+    bag = tmp_path / 'bag' if groups == 2 else None
+    proc = subprocess.run(fleet_cmd(install_exe, case, groups, iterations, tmp_path, bag=bag), capture_output=True,
+                          text=True, timeout=180)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     result = json.loads((tmp_path / 'result.json').read_text())
     want, steps = expected(case, iterations)
@@ -58,6 +60,30 @@ def test_fleet_theta_sequence_is_the_offline_one(install_exe, tmp_path, name):
     if 'falls' in case:
         assert steps < result['episodes'] * 80      # some episodes did end early
     assert result['fleet']['ignored_results'] == 0
+    if bag is not None:
+        check_fleet_bag(bag, result, per_group)
+
+
+def check_fleet_bag(bag, result, per_group):
+    """The bag (read by rosbags) holds every group's loop and the learner's traffic."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_JAZZY)
+    msgs = {}
+    with Reader(bag) as reader:
+        for conn, _, raw in reader.messages():
+            msgs.setdefault(conn.topic, []).append(store.deserialize_cdr(raw, conn.msgtype))
+    ns = '/queues_equal'
+    results = [json.loads(m.data) for m in msgs[f'{ns}/learner/results']]
+    assert len(results) == result['episodes']
+    assert sum(r['ticks'] for r in results) == result['ticks']
+    plans = [json.loads(m.data) for m in msgs[f'{ns}/learner/plans']]
+    assert {(p['iteration'], p['index']) for p in plans} == {(r['iteration'], r['index']) for r in results}
+    thetas = [json.loads(m.data) for m in msgs[f'{ns}/learner/theta']]
+    assert thetas[-1]['finished'] and thetas[-1]['theta'] == result['theta_history'][-1]
+    for g, res in per_group.items():
+        assert len(msgs[f'{ns}/{g}/plant/command']) == res['ticks']
+        assert len(msgs[f'{ns}/{g}/clock']) >= res['ticks']
 
 
 def _wait_for(path, text, proc, deadline_s=90):
@@ -132,3 +158,16 @@ def test_the_learner_killed_and_resumed_from_its_checkpoint_gives_the_same_numbe
     result = json.loads((tmp_path / 'result.json').read_text())
     want, _ = expected(case, iterations)
     assert result['theta_history'] == want
+
+
+@pytest.mark.parametrize('args,match', [
+    (['-p', 'controllers:=[a, b]', '-p', 'estimator:=bogus'], "parameter 'estimator' must be one of"),
+    (['-p', 'controllers:=[a, b]', '-p', 'group_timeout:=0.0'], "parameter 'group_timeout' must be > 0"),
+    (['-p', 'controllers:=[a, b]', '-p', 'grup_timeout:=1.0'], "did you mean 'group_timeout'"),
+    ([], "parameter 'controllers' must list at least one controller name"),
+])
+def test_the_learner_node_refuses_bad_parameters_with_one_line(ros_domain, install_exe, args, match):
+    proc = subprocess.run([install_exe('learner'), '--ros-args', *args], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if 'error' in line]
+    assert len(errors) == 1 and match in errors[0], proc.stderr
