@@ -613,8 +613,8 @@ class Mixer:
                                  'nothing is told until it is back')
         elif not gone and self.orphaned:
             self.out.log('info', 'the learner is back: learning again from this episode')
-        self.orphaned = gone
-        if gone:
+        changed, self.orphaned = gone != self.orphaned, gone
+        if changed:
             self.out.publish_diagnostics()
         return gone
 

@@ -14,8 +14,12 @@ every float are read straight from the bytes (:data:`improper_mixer.cdr.NUMBER_R
 most of the mixer's time per tick.
 
 The node waits for the graph before it starts: every input has a publisher (of ``command_type``:
-another type is a wiring error, exit code 2), the reset service is up and, in lockstep, the state
-topic and the output are matched, on two polls 0.2 s apart.
+another type is a wiring error, exit code 2), the reset service is up (and the plant's keyed
+``plant/reset_episode``, given up to 2 s more: a plant without one is reset by ``plant/reset``)
+and, in lockstep, the state topic and the output are matched, on two polls 0.2 s apart.
+
+A fleet group (``fleet_learner`` set) plays the plans of a learner node instead of its own
+learner's (:mod:`improper_mixer.fleet_link`).
 """
 from __future__ import annotations
 
@@ -57,6 +61,8 @@ _WAITING_LOG_S = 5.0
 # A fresh participant discovers only live ones (a killed process announces nothing), so another
 # writer on the output seen this soon after the start is a second live mixer, and this is the new one.
 _NEWCOMER_S = 8.0
+# How long, once the plain reset service is found, the mixer waits for the plant's keyed reset.
+_KEYED_RESET_WAIT_S = 2.0
 
 
 class MixerNode(MixerParameters, Node):
@@ -90,6 +96,7 @@ class MixerNode(MixerParameters, Node):
         self._state_stamp = stamp_reader(state_cls)
         self.done = Future()
         self._warned_unkeyed = False
+        self._keyed_wait_t0 = None
         self._throttled = {}
         self._resolved_names = {}
         if cfg.fleet_learner:  # a fleet group: the learner node plans, this mixer plays
@@ -259,6 +266,13 @@ class MixerNode(MixerParameters, Node):
             return False
         if self.reset_client is not None and not self.reset_client.service_is_ready():
             missing.append(f'the service {self.resolve_service_name(self.reset_client.srv_name)}')
+        elif self.reset_episode_client is not None and not self.reset_episode_client.service_is_ready():
+            # a plant offers both resets together: give discovery a moment to find the keyed one,
+            # or the first episodes would use the reset count (a plant without it: plain resets)
+            if self._keyed_wait_t0 is None:
+                self._keyed_wait_t0 = time.monotonic()
+            if time.monotonic() - self._keyed_wait_t0 < _KEYED_RESET_WAIT_S:
+                missing.append(f'the service {self.resolve_service_name(self.reset_episode_client.srv_name)}')
         if self.cfg.lockstep:
             # otherwise the first state or command can be lost to discovery and the loop never starts
             if not self.sub_state.get_publisher_count():
