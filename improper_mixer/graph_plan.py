@@ -273,6 +273,8 @@ def plan_fleet(sc, n_groups: int, *, namespace: str | None = None, shared: dict 
     learner_params = {k: v for k, v in learner_params.items() if v is not None}  # unset (theta): the default
     learner_params['resume'] = bool(learner_params.get('resume', False))
     learner_params.setdefault('wait_for_groups', int(n_groups))  # all start together: all get work
+    if mixer_over.get('wait_for_observers'):  # a recorder: it hears the plans from the first one
+        learner_params.setdefault('wait_for_observers', int(mixer_over['wait_for_observers']))
     nodes = [PlannedNode('learner', 'learner', 'learner', learner_params)]
     group_mixer = {k: v for k, v in mixer_over.items() if k not in ('iterations', 'result_path', 'checkpoint_path',
                                                                      'resume')}

@@ -5,7 +5,7 @@
 The node is a thin adapter of :class:`improper_mixer.fleet.FleetLearner` (see that module for the
 protocol and why the theta sequence does not depend on the number of groups). Its parameters are
 the learner's rows of :data:`improper_mixer.config.MIXER_PARAMETERS` (:data:`LEARNER_NODE_KEYS`,
-with the same names, defaults and checks as the mixer's) plus ``group_timeout`` and ``wait_for_groups``.
+with the same names, defaults and checks as the mixer's) plus ``group_timeout``, ``wait_for_groups`` and ``wait_for_observers``.
 
 Topics (std_msgs/String JSON unless said otherwise; names under the node, ``/<ns>/learner/...``):
 
@@ -18,7 +18,7 @@ Topics (std_msgs/String JSON unless said otherwise; names under the node, ``/<ns
 Checkpoint (``checkpoint_path``, the mixer's format) after every update; ``resume: true`` replays the
 interrupted iteration in full (plans of the old session are void: their results are ignored).
 Once the ``iterations`` are made it says so on ``~/theta`` (``finished``), writes ``result_path``
-and exits 0 when no group listens any more (or after :data:`LINGER_S`).
+and exits 0 once the groups have gone quiet (:data:`QUIET_S`; at most :data:`LINGER_S`).
 """
 from __future__ import annotations
 
@@ -51,7 +51,9 @@ LEARNER_NODE_KEYS = ('controllers', 'estimator', 'learning_rate', 'runs', 'rollo
                      'step_size', 'natural_episodes', 'window', 'max_kl', 'momentum', 'reuse', 'exploration', 'gamma',
                      'episode_length', 'dwell_ticks', 'seed', 'iterations', 'theta0', 'theta', 'result_path',
                      'checkpoint_path', 'resume')
-#: After finishing, exit once no group subscribes to ~/theta, or after this long.
+#: After finishing, exit once no group has said anything for QUIET_S (they stop when they hear it
+#: has finished; a busy group still sends its status every second), or after LINGER_S.
+QUIET_S = 2.5
 LINGER_S = 30.0
 OK, WARN, ERROR = 0, 1, 2
 
@@ -100,6 +102,12 @@ class LearnerNode(Node):
             read_only=True)).value
         if not isinstance(wait_for_groups, int) or wait_for_groups < 0:
             raise ValueError(f"parameter 'wait_for_groups' must be an integer >= 0, got {wait_for_groups!r}")
+        self.wait_for_observers = self.declare_parameter('wait_for_observers', 0, ParameterDescriptor(
+            description='hand out plans only once this many subscribers besides a group hear ~/plans (a recorder)',
+            read_only=True)).value
+        if not isinstance(self.wait_for_observers, int) or self.wait_for_observers < 0:
+            raise ValueError("parameter 'wait_for_observers' must be an integer >= 0, "
+                             f'got {self.wait_for_observers!r}')
         check_known_parameters(self, argv, allow_shared=True)
         self.cfg = cfg = MixerConfig.from_params(values)
         self.names = list(cfg.controllers)
@@ -125,6 +133,7 @@ class LearnerNode(Node):
         self._finished_at = None
         self._throttled = {}
         self._groups_seen = set()
+        self._last_group_message = time.monotonic()
 
         self.pub_theta = self.create_publisher(String, '~/theta', LATCHED_QOS)
         self.pub_plans = self.create_publisher(String, '~/plans', STREAM_QOS)
@@ -146,11 +155,14 @@ class LearnerNode(Node):
 
     # -- messages in ------------------------------------------------------------------------------
     def _on_status(self, msg):
+        self._last_group_message = time.monotonic()
         try:
             d = read_status(msg.data)
         except ValueError as exc:
             self._log('warn', f'ignoring a malformed group status: {exc}', 5.0, 'bad status')
             return
+        if self.pub_plans.get_subscription_count() < 1 + self.wait_for_observers:
+            return  # a recorder must hear the plans too; the group asks again within a second
         if d['group'] not in self._groups_seen:
             self._groups_seen.add(d['group'])
             self._log('info', f'group {d["group"]} joined ({len(self._groups_seen)} so far)')
@@ -158,6 +170,7 @@ class LearnerNode(Node):
                                         bool(d.get('paused', False))))
 
     def _on_result(self, msg):
+        self._last_group_message = time.monotonic()
         if self.done.done():
             return
         try:
@@ -228,8 +241,9 @@ class LearnerNode(Node):
         self._publish_theta()
         self._publish_diagnostics()
         if self._finished_at is not None and not self.done.done():
-            listening = self.pub_theta.get_subscription_count()
-            if listening == 0 or time.monotonic() - self._finished_at > LINGER_S:
+            # the groups stop when they hear it has finished; a recorder may listen on: not counted
+            quiet = time.monotonic() - self._last_group_message > QUIET_S
+            if quiet or time.monotonic() - self._finished_at > LINGER_S:
                 self.done.set_result(True)
 
     def _finish(self):

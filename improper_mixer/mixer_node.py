@@ -281,6 +281,9 @@ class MixerNode(MixerParameters, Node):
                 missing.append(f'a publisher on {self.sub_reward.topic_name}')
             if not self.pub_cmd.get_subscription_count():
                 missing.append(f'a subscriber on {self.pub_cmd.topic_name}')
+        if self.fleet is not None and self.fleet.pub_result.get_subscription_count() < 1 + self.cfg.wait_for_observers:
+            # the learner (and a recorder) must hear this group's first episode
+            missing.append(f'the learner {self.cfg.fleet_learner} (a subscriber on {self.fleet.pub_result.topic_name})')
         if self.pub_selected.get_subscription_count() < self.cfg.wait_for_observers:
             missing.append(f'{self.cfg.wait_for_observers} subscriber(s) on {self.pub_selected.topic_name}')
         self._missing = missing
