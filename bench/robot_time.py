@@ -56,8 +56,8 @@ from improper_mixer.rollout import OfflineRunner  # noqa: E402
 from sample_efficiency import two_queue_mixture_values  # noqa: E402
 
 SCENARIOS = ('queues-equal', 'queues-unequal', 'queues-lqf', 'path-graph', 'cartpole-asymmetric', 'chain-mdp')
-METHODS = ('paper', 'two-sided', 'score', 'natural', 'exp3', 'ucb1', 'projection-free')
-NEW = 'natural'
+METHODS = ('paper', 'two-sided', 'score', 'response-surface', 'natural', 'exp3', 'ucb1', 'projection-free')
+NEW = 'response-surface'
 P0 = (0.9, 0.1)
 #: today's estimators' learning rates, the best of a small sweep per scenario (favours them)
 TUNED = {
@@ -130,6 +130,10 @@ def method_settings(method, name):
                 'learning_rate': TUNED[name]['two-sided']}, True
     if method == 'score':
         return {**base, 'estimator': 'score', 'episodes': 10, 'learning_rate': TUNED[name]['score']}, False
+    if method == 'response-surface':
+        d = LearnerSettings()
+        return {**base, 'estimator': method, 'surface_radius': d.surface_radius,
+                'surface_confidence': d.surface_confidence, 'surface_memory': d.surface_memory}, False
     if method == 'natural':
         d = LearnerSettings()
         return {**base, 'estimator': 'natural', 'step_size': d.step_size, 'natural_episodes': d.natural_episodes,

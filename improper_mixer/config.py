@@ -80,6 +80,12 @@ MIXER_PARAMETERS = (
        range=(0.0, 1.0)),
     _p('reuse', _LEARNER.reuse, 'natural: importance-weighted reuse of the kept episodes'),
     _p('exploration', 0.0, "exp3: uniform exploration gamma; ucb1: bonus width c; 0 = the method's default"),
+    _p('surface_radius', _LEARNER.surface_radius, 'response-surface: size of the local lattice around the '
+       'recommendation, in (0, 1]', range=(0.0, 1.0)),
+    _p('surface_confidence', _LEARNER.surface_confidence, 'response-surface: z of the test that moves the '
+       'recommendation off the best single controller (>= 0)', range=_POSITIVE),
+    _p('surface_memory', _LEARNER.surface_memory, 'response-surface: episodes the surface is fitted on '
+       '(>= one lattice pass)', range=(1, 1 << 31)),
     _p('gamma', _LEARNER.gamma, 'discount factor in (0, 1)', range=(0.0, 1.0)),
     _p('episode_length', 30, 'ticks per episode (lt), >= 1', range=(1, 1 << 31)),
     _p('dwell_ticks', 1, 'resample the controller only every k ticks (>= 1); applies from the next tick', True,
@@ -256,7 +262,12 @@ def learner_settings(params: dict, n_controllers: int | None = None) -> LearnerS
         raise ValueError(f"parameter 'reuse' must be true or false, got {p['reuse']!r}")
     max_kl = _number(p, 'max_kl', zero_ok=True)
     exploration = _number(p, 'exploration', zero_ok=True)
+    surface_radius = _number(p, 'surface_radius', positive=True)
+    if surface_radius > 1.0:
+        raise ValueError(f"parameter 'surface_radius' must lie in (0, 1], got {surface_radius}")
     return LearnerSettings(
+        surface_radius=surface_radius, surface_confidence=_number(p, 'surface_confidence', zero_ok=True),
+        surface_memory=_integer(p, 'surface_memory'),
         step_size=_number(p, 'step_size', positive=True), natural_episodes=_integer(p, 'natural_episodes'),
         window=_integer(p, 'window', zero_ok=True), max_kl=max_kl or None, momentum=momentum,
         reuse=p['reuse'], exploration=exploration or None,

@@ -45,17 +45,20 @@ from .policy import softmax
 
 __all__ = ['GradientEstimator', 'ExactGradient', 'GradEst', 'ScoreFunction', 'ESTIMATORS', 'ROLLOUT_ESTIMATORS',
            'SOFTMAX_ESTIMATORS', 'BANDIT_LEARNERS', 'EpisodeResults', 'unit_sphere', 'tick_probabilities',
-           'reward_to_go', 'baseline_features', 'fit_baseline', 'solve_baseline', 'controller_advantages', 'natural_gradient', 'importance_weights']
+           'reward_to_go', 'baseline_features', 'fit_baseline', 'solve_baseline', 'controller_advantages', 'natural_gradient', 'importance_weights',
+           'scheffe_features', 'simplex_lattice', 'quadratic_form', 'maximise_on_simplex', 'project_to_simplex',
+           'fit_response_surface']
 
 # The names of the ``estimator`` setting, in one place. ``exact`` needs a gradient oracle (finite
 # MDPs only); every other one learns from rollouts, so a mixer on a plant can run it.
 # ``natural`` is the natural policy gradient learner (:class:`improper_mixer.learners.NaturalPG`),
-# ``exp3``, ``ucb1`` and ``projection-free`` are bandits over the controllers as arms (one
+# ``response-surface`` the mixture response-surface learner (:class:`improper_mixer.learners.ResponseSurface`,
+# the default), ``exp3``, ``ucb1`` and ``projection-free`` are bandits over the controllers as arms (one
 # controller per episode; :class:`~improper_mixer.learners.Exp3`, :class:`~improper_mixer.learners.UCB1`,
 # :class:`~improper_mixer.learners.ProjectionFreePG`, Algorithm 2).
 SOFTMAX_ESTIMATORS = ('exact', 'paper', 'two-sided', 'score')
 BANDIT_LEARNERS = ('exp3', 'ucb1', 'projection-free')
-ESTIMATORS = SOFTMAX_ESTIMATORS + ('natural',) + BANDIT_LEARNERS
+ESTIMATORS = SOFTMAX_ESTIMATORS + ('natural', 'response-surface') + BANDIT_LEARNERS
 ROLLOUT_ESTIMATORS = tuple(e for e in ESTIMATORS if e != 'exact')
 
 
@@ -533,3 +536,141 @@ def controller_advantages(selections, sampled, q, credit, probabilities, prior: 
     sums = np.asarray(credit, dtype=np.float64).reshape(-1) @ onehot
     adv = sums / (counts + float(prior))
     return adv - float(np.asarray(probabilities) @ adv)
+
+
+# -- the mixture response surface (used by learners.ResponseSurface) ------------------------------------
+
+def scheffe_features(probabilities) -> np.ndarray:
+    """Terms of Scheffé's canonical quadratic mixture polynomial: (..., M) -> (..., M (M + 1) / 2).
+
+    V(p) = sum_m b_m p_m + sum_{m < k} b_mk p_m p_k (Scheffé 1958, "Experiments with mixtures"):
+    every quadratic function of p restricted to the simplex has exactly one such form (the
+    constant and the squares are absorbed through sum_m p_m = 1), so the model has no redundant
+    coefficient. Columns: the M linear terms, then the products in ``itertools.combinations`` order.
+    """
+    p = np.asarray(probabilities, dtype=np.float64)
+    m = p.shape[-1]
+    i, k = np.triu_indices(m, 1)
+    return np.concatenate([p, p[..., i] * p[..., k]], axis=-1)
+
+
+def simplex_lattice(m: int) -> np.ndarray:
+    """Scheffé's {M, 2} simplex-lattice design: the M vertices, then the M (M - 1) / 2 edge midpoints.
+
+    Exactly as many points as :func:`scheffe_features` has terms, and the design matrix is
+    invertible, so one pass identifies the quadratic (Scheffé 1958).
+    """
+    m = _positive_int(m, 'm')
+    eye = np.eye(m)
+    i, k = np.triu_indices(m, 1)
+    return np.concatenate([eye, 0.5 * (eye[i] + eye[k])], axis=0)
+
+
+def quadratic_form(coefficients, m: int):
+    """(b (M,), Q (M, M)) with V(p) = b . p + p^T Q p / 2 for Scheffé coefficients (Q: zero diagonal)."""
+    c = np.asarray(coefficients, dtype=np.float64)
+    b = c[:m].copy()
+    q = np.zeros((m, m))
+    i, k = np.triu_indices(m, 1)
+    q[i, k] = q[k, i] = c[m:]
+    return b, q
+
+
+def maximise_on_simplex(b, q, max_faces_dim: int = 8) -> np.ndarray:
+    """The maximiser over the probability simplex of b . p + p^T Q p / 2 (Q symmetric, any sign).
+
+    The maximum of a quadratic over a polytope lies in the relative interior of one of its faces
+    (a vertex is a face), where it is a stationary point of the quadratic restricted to that face:
+    for each support S the KKT system [Q_SS 1; 1^T 0] [x; -lambda] = [-b_S; 1] gives the
+    candidate, kept if x >= 0. Enumerating the 2^M - 1 faces finds the global maximum also of an
+    indefinite fitted model. Above ``max_faces_dim`` controllers (2^M solves) a projected-gradient
+    ascent from every vertex and the centroid is used instead.
+    """
+    b = np.asarray(b, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    m = len(b)
+
+    def val(p):
+        return float(b @ p + 0.5 * p @ q @ p)
+
+    candidates = [np.eye(m)[j] for j in range(m)]
+    if m <= max_faces_dim:
+        for size in range(2, m + 1):
+            for support in _combinations(m, size):
+                s = list(support)
+                a = np.zeros((size + 1, size + 1))
+                a[:size, :size] = q[np.ix_(s, s)]
+                a[:size, size] = 1.0
+                a[size, :size] = 1.0
+                try:
+                    sol = np.linalg.solve(a, np.concatenate([-b[s], [1.0]]))
+                except np.linalg.LinAlgError:
+                    continue
+                x = sol[:size]
+                if not np.all(np.isfinite(x)) or np.any(x < -1e-12):
+                    continue
+                p = np.zeros(m)
+                p[s] = np.clip(x, 0.0, None)
+                candidates.append(p / p.sum())
+    else:
+        step = 1.0 / max(1e-12, np.abs(q).sum(axis=1).max() + 1e-12)
+        for start in candidates[:m] + [np.full(m, 1.0 / m)]:
+            p = start.copy()
+            for _ in range(500):
+                p = project_to_simplex(p + step * (b + q @ p))
+            candidates.append(p)
+    values = [val(p) for p in candidates]
+    return candidates[int(np.argmax(values))]
+
+
+def _combinations(m, size):
+    import itertools
+    return itertools.combinations(range(m), size)
+
+
+def project_to_simplex(v) -> np.ndarray:
+    """Euclidean projection of v (M,) onto the probability simplex (Held, Wolfe & Crowder 1974)."""
+    v = np.asarray(v, dtype=np.float64)
+    u = np.sort(v)[::-1]
+    css = np.cumsum(u) - 1.0
+    idx = np.arange(1, len(v) + 1)
+    rho = np.nonzero(u - css / idx > 0)[0][-1]
+    return np.maximum(v - css[rho] / (rho + 1.0), 0.0)
+
+
+def fit_response_surface(mixtures, returns, ridge: float = 1e-9, variance_floor: float = 0.05):
+    """Scheffé quadratic V(p) fitted to episode returns by feasible generalised least squares.
+
+    Each episode's return is an unbiased sample of V at the mixture it was played with (the
+    selections are i.i.d. per tick given p), with a variance that depends on p (an unstable
+    controller's returns spread far more than a stabilising mixture's). Ordinary least squares
+    first; then the squared residuals are regressed on the same terms (a variance function,
+    Carroll & Ruppert 1988, Ch. 3), floored at ``variance_floor`` times their mean, and the
+    returns are refitted with weights 1/variance. With fewer than twice as many episodes as terms
+    the OLS fit is kept. Returns (coefficients (F,), covariance (F, F)) of the coefficients: the
+    weighted fit's (X' W X)^-1 times its residual mean square (the spread of the returns when the
+    design is saturated and no residual is left).
+    """
+    x = scheffe_features(np.asarray(mixtures, dtype=np.float64))
+    y = np.asarray(returns, dtype=np.float64)
+    n, f = x.shape
+
+    def solve(w):
+        a = x.T @ (w[:, None] * x)
+        a = a + (ridge * max(np.trace(a), 1e-300) / f) * np.eye(f)
+        inv = np.linalg.pinv(a)
+        return inv @ (x.T @ (w * y)), inv
+
+    w = np.ones(n)
+    coef, inv = solve(w)
+    if n >= 2 * f:
+        res2 = (y - x @ coef) ** 2
+        vcoef = np.linalg.lstsq(x, res2, rcond=None)[0]
+        var = np.maximum(x @ vcoef, variance_floor * res2.mean() + 1e-300)
+        w = 1.0 / var
+        coef, inv = solve(w)
+    if n > f:
+        s2 = float(np.sum(w * (y - x @ coef) ** 2) / (n - f))
+    else:
+        s2 = float(np.var(y)) * (1.0 if n < 2 else n / (n - 1))
+    return coef, inv * s2

@@ -33,7 +33,7 @@ from .policy import softmax, validate_probabilities, validate_theta
 from .streams import LEARNER, seed_sequence
 
 __all__ = ['RolloutPlan', 'PlanBatch', 'SoftmaxPG', 'LearnerSettings', 'ask_together', 'tell_together', 'ProjectionFreePG',
-           'NaturalPG', 'Exp3', 'UCB1', 'DivergenceError', 'theorem_5_1_step_size', 'make_learner']
+           'NaturalPG', 'ResponseSurface', 'Exp3', 'UCB1', 'DivergenceError', 'theorem_5_1_step_size', 'make_learner']
 
 
 class DivergenceError(ValueError, FloatingPointError):
@@ -811,6 +811,169 @@ class NaturalPG(_PlannedLearner):
         self.buffer = buffer
 
 
+class ResponseSurface(_PlannedLearner):
+    """The mixture as an experiment with mixtures: a fitted quadratic response surface, one episode per update.
+
+    The value of a mixture, V(p), is what the episodes measure directly: the controller of every
+    tick is drawn i.i.d. from p, so an episode's return is an unbiased sample of V(p). Across the
+    simplex V changes far more than within the noise of one return (queues-equal: V(0) = -40,
+    V(0.5) = -25, returns spread by ~8), so comparing whole episodes at well-separated mixtures
+    locates the optimum in far fewer ticks than estimating a local gradient from the per-tick
+    credit. The learner treats it as response-surface methodology (Box & Wilson 1951) for
+    mixtures (Scheffé 1958):
+
+    * design: Scheffé's {M, 2} simplex lattice (the M controllers alone, then every 50/50 pair;
+      :func:`~improper_mixer.estimators.simplex_lattice`), first the vertices; then passes of the
+      same lattice shrunk around the current recommendation c, c + ``radius`` (L - c), which
+      refine the model where it is used; the whole lattice again at passes 1, 2, 4, 8, ... (its
+      share of the episodes falls like log n / n, so the bad controllers are played alone less
+      and less often);
+    * model: the canonical quadratic V(p) = sum b_m p_m + sum_{m<k} b_mk p_m p_k over the last
+      ``memory`` episodes, by feasible generalised least squares (per-episode variance modelled by
+      the same terms; :func:`~improper_mixer.estimators.fit_response_surface`), refitted when a
+      lattice pass ends;
+    * recommendation (``probabilities``): the maximiser of the fitted surface over the simplex
+      (:func:`~improper_mixer.estimators.maximise_on_simplex`, exact by enumerating faces), unless
+      it is not significantly better than the best single controller: the learner leaves the
+      vertex with the highest lower confidence bound only if the model's predicted gain exceeds
+      ``confidence`` standard errors of that difference (a one-sided z-test on the fitted
+      coefficients' covariance). A quadratic is a biased model near a corner optimum (it bends
+      where the true V flattens); the test keeps such optima at their corner, while interior
+      optima (gains of many standard errors) pass it at once. Before the first lattice pass is
+      complete the recommendation is softmax(theta0), then, once every controller was played
+      alone, the best of them.
+
+    The plans are deterministic (no random numbers besides the selection stream's), so a
+    checkpoint replays the same design; ``theta`` is log p of the recommendation (floored at
+    1e-12, finite). Nothing here needs the per-tick records: only each episode's return, the
+    mixture it was planned with and, if the mixer masked controllers, the mixture the ticks
+    really drew from (the average of the masked per-tick distributions).
+
+    Parameters
+    ----------
+    n_controllers : int
+    gamma : float in (0, 1)
+        Only recorded (the returns arrive discounted).
+    radius : float in (0, 1]
+        Size of the local lattice around the recommendation (1: the whole simplex again).
+    confidence : float >= 0
+        z of the test that moves the recommendation off the best single controller.
+    memory : int
+        Episodes the model is fitted on (the newest; bounds the state and lets it follow a slowly
+        changing plant).
+    theta0, seed, trial : as :class:`SoftmaxPG`.
+    """
+
+    def __init__(self, n_controllers, gamma=0.9, radius=0.5, confidence=2.0, memory=3000, theta0=1.0,
+                 seed=0, trial=0):
+        super().__init__(n_controllers, seed, trial)
+        _check_gamma(gamma)
+        self.gamma = float(gamma)
+        self.radius = _check_positive(radius, 'radius')
+        if self.radius > 1:
+            raise ValueError(f'radius must lie in (0, 1], got {radius}')
+        self.confidence = _check_positive(confidence, 'confidence', zero_ok=True)
+        self.memory = _check_positive(memory, 'memory', integer=True)
+        self.lattice = est.simplex_lattice(self.n_controllers)
+        if self.memory < len(self.lattice):
+            raise ValueError(f'memory must hold at least one lattice pass ({len(self.lattice)} episodes), '
+                             f'got {memory}')
+        theta = np.broadcast_to(np.asarray(theta0, dtype=np.float64), (self.n_controllers,)).copy()
+        self.recommendation = softmax(validate_theta(theta, 'theta0'))
+        self.mixtures = []  # played mixture of each kept episode (lists)
+        self.returns = []
+        self.passes = 0     # lattice passes completed
+        self.position = 0   # episodes played of the current pass
+
+    @property
+    def probabilities(self) -> np.ndarray:
+        return self.recommendation.copy()
+
+    @property
+    def theta(self) -> np.ndarray:
+        return np.log(np.maximum(self.recommendation, 1e-12))
+
+    def _pass_is_global(self, index):
+        # pass 0 and the passes 1, 2, 4, 8, ... play the whole lattice before the local one
+        return index == 0 or (index & (index - 1)) == 0
+
+    def _current_pass(self):
+        """The mixtures of the pass in progress: (the whole lattice and) the local one."""
+        g = self.lattice
+        if self.passes == 0:
+            return g
+        local = self.recommendation + self.radius * (g - self.recommendation)
+        return np.concatenate([g, local]) if self._pass_is_global(self.passes) else local
+
+    def _make_plan(self):
+        p = self._current_pass()[self.position]
+        key = self.next_key
+        self.next_key += 1
+        return PlanBatch(np.log(np.maximum(p, 1e-12))[None], p[None].copy(), np.array([key], dtype=np.int64))
+
+    def _played_mixture(self, results):
+        p = self._plan.probabilities[0]
+        if results.available is None:
+            return p
+        sel = results.selections
+        played = np.ones(results.available.shape[1], dtype=bool) if sel is None else np.asarray(sel)[0] >= 0
+        fresh = played if results.sampled is None else np.asarray(results.sampled, dtype=bool)[0] & played
+        q = est.tick_probabilities(p, results.available[0])
+        return q[fresh].mean(axis=0) if fresh.any() else p
+
+    def _update(self):
+        results = self._told_results()
+        ret = float(results.returns[0])
+        self.mixtures.append(self._played_mixture(results).tolist())
+        self.returns.append(ret)
+        del self.mixtures[:-self.memory], self.returns[:-self.memory]
+        self.position += 1
+        size = len(self._current_pass())
+        m = self.n_controllers
+        if self.passes == 0 and self.position == m:
+            # every controller played alone once: the best of them (the linear model's maximiser)
+            self.recommendation = np.eye(m)[int(np.argmax(self.returns[-m:]))]
+        block_end = self.position == size or (self.position == len(self.lattice) and self.passes > 0
+                                              and self._pass_is_global(self.passes))
+        if block_end:
+            self.recommendation = self._recommend()
+        if self.position == size:
+            self.passes += 1
+            self.position = 0
+        step = np.asarray(self.recommendation) - np.asarray(self._plan.probabilities[0])
+        return self._finish_iteration(step, self.recommendation, self.theta, ret, 1)
+
+    def _recommend(self):
+        """The maximiser of the fitted surface, or the best single controller if it is not
+        significantly better (see the class notes)."""
+        m = self.n_controllers
+        coef, cov = est.fit_response_surface(np.array(self.mixtures), np.array(self.returns))
+        if not (np.all(np.isfinite(coef)) and np.all(np.isfinite(cov))):
+            raise DivergenceError('the response surface fit is not finite; update refused, mixture kept')
+        best = est.maximise_on_simplex(*est.quadratic_form(coef, m))
+        x_vertices = est.scheffe_features(np.eye(m))
+        pred = x_vertices @ coef
+        se = np.sqrt(np.maximum(np.einsum('if,fg,ig->i', x_vertices, cov, x_vertices), 0.0))
+        v = int(np.argmax(pred - self.confidence * se))
+        diff = est.scheffe_features(best) - x_vertices[v]
+        gain = float(diff @ coef)
+        sd = float(np.sqrt(max(diff @ cov @ diff, 0.0)))
+        return best if gain > self.confidence * sd else np.eye(m)[v]
+
+    def _params_state(self):
+        return {'recommendation': self.recommendation.tolist(), 'mixtures': copy.deepcopy(self.mixtures),
+                'returns': list(self.returns), 'passes': self.passes, 'position': self.position}
+
+    def _load_params(self, params):
+        self.recommendation = validate_probabilities(np.asarray(params['recommendation'], dtype=np.float64),
+                                                     'checkpoint recommendation')
+        self.mixtures = [list(map(float, p)) for p in params['mixtures']]
+        self.returns = [float(r) for r in params['returns']]
+        if len(self.mixtures) != len(self.returns) or any(len(p) != self.n_controllers for p in self.mixtures):
+            raise ValueError('checkpoint mixtures and returns do not match')
+        self.passes, self.position = int(params['passes']), int(params['position'])
+
+
 class _ArmBandit(_PlannedLearner):
     """Bandits over the controllers as arms: one controller plays a whole episode.
 
@@ -1027,18 +1190,28 @@ def make_learner(n_controllers: int, estimator: str = 'score', *, gamma: float =
                  common_random_numbers: bool = True, gradient_fn=None,
                  step_size: float | None = None, natural_episodes: int | None = None,
                  window: int | None = None, max_kl: float | None = None, reuse: bool | None = None,
-                 momentum: float | None = None, exploration: float | None = None, **natural_options):
+                 momentum: float | None = None, exploration: float | None = None,
+                 surface_radius: float | None = None, surface_confidence: float | None = None,
+                 surface_memory: int | None = None, **natural_options):
     """Build a learner from the names used in config files and on the command line.
 
     ``estimator`` is one of :data:`improper_mixer.estimators.ESTIMATORS`: ``exact`` (needs
     ``gradient_fn``), ``paper`` (GradEst, Algorithm 4), ``two-sided`` (antithetic GradEst with
     common random numbers) or ``score`` give a :class:`SoftmaxPG`; ``natural`` a :class:`NaturalPG`
     (``step_size``, ``natural_episodes``, ``window``, ``max_kl``, ``momentum``, ``reuse``, and any
-    other :class:`NaturalPG` keyword; ``learning_rate`` is not used); ``exp3``, ``ucb1`` a bandit over the controllers as arms (``exploration``);
+    other :class:`NaturalPG` keyword; ``learning_rate`` is not used); ``response-surface`` a
+    :class:`ResponseSurface` (``surface_radius``, ``surface_confidence``, ``surface_memory``; the
+    default estimator); ``exp3``, ``ucb1`` a bandit over the controllers as arms (``exploration``);
     ``projection-free`` Algorithm 2 (:class:`ProjectionFreePG`, rate ``alpha``, default 0.1) with one
     arm per episode and returns mapped to [0, 1]. None means the default of :class:`LearnerSettings`.
     """
     d = LearnerSettings
+    if estimator == 'response-surface':
+        return ResponseSurface(n_controllers, gamma=gamma,
+                               radius=d.surface_radius if surface_radius is None else surface_radius,
+                               confidence=d.surface_confidence if surface_confidence is None else surface_confidence,
+                               memory=d.surface_memory if surface_memory is None else surface_memory,
+                               theta0=theta0, seed=seed, trial=trial)
     if estimator == 'natural':
         return NaturalPG(n_controllers, gamma=gamma,
                          step_size=d.step_size if step_size is None else step_size,
@@ -1116,9 +1289,13 @@ class LearnerSettings:
     exploration : float or None
         ``exp3``: the uniform exploration gamma (default 0.1); ``ucb1``: the bonus width c
         (default 1). ``projection-free`` uses ``alpha`` (default 0.1) as Algorithm 2's rate.
+    surface_radius, surface_confidence, surface_memory
+        ``response-surface`` (the default estimator, :class:`ResponseSurface`): size of the local
+        lattice around the recommendation, z of the test that leaves the best single controller,
+        episodes the surface is fitted on. One setting for every plant.
     """
 
-    estimator: str = 'paper'
+    estimator: str = 'response-surface'
     learning_rate: float | None = 1e-4
     gamma: float = 0.9
     seed: int = 0
@@ -1135,6 +1312,9 @@ class LearnerSettings:
     momentum: float = 0.9
     reuse: bool = False
     exploration: float | None = None
+    surface_radius: float = 0.5
+    surface_confidence: float = 2.0
+    surface_memory: int = 3000
 
     def build(self, n_controllers: int, trial: int = 0, gradient_fn=None,
               common_random_numbers: bool = True):
@@ -1146,4 +1326,5 @@ class LearnerSettings:
                             gradient_fn=gradient_fn, step_size=self.step_size,
                             natural_episodes=self.natural_episodes, window=self.window,
                             max_kl=self.max_kl, reuse=self.reuse, momentum=self.momentum,
-                            exploration=self.exploration)
+                            exploration=self.exploration, surface_radius=self.surface_radius,
+                            surface_confidence=self.surface_confidence, surface_memory=self.surface_memory)
