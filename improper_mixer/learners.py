@@ -919,6 +919,7 @@ class ResponseSurface(_PlannedLearner):
         played = np.ones(results.available.shape[1], dtype=bool) if sel is None else np.asarray(sel)[0] >= 0
         fresh = played if results.sampled is None else np.asarray(results.sampled, dtype=bool)[0] & played
         q = est.tick_probabilities(p, results.available[0])
+        fresh = fresh & (q.sum(axis=-1) > 0)  # a tick with nothing drawable available draws nothing
         return q[fresh].mean(axis=0) if fresh.any() else p
 
     def _update(self):
