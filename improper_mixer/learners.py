@@ -880,8 +880,8 @@ class ResponseSurface(_PlannedLearner):
                              f'got {memory}')
         theta = np.broadcast_to(np.asarray(theta0, dtype=np.float64), (self.n_controllers,)).copy()
         self.recommendation = softmax(validate_theta(theta, 'theta0'))
-        self.mixtures = []  # played mixture of each kept episode (lists)
-        self.returns = []
+        self.mixtures = np.zeros((0, self.n_controllers))  # played mixture of each kept episode
+        self.returns = np.zeros(0)
         self.passes = 0     # lattice passes completed
         self.position = 0   # episodes played of the current pass
 
@@ -925,9 +925,8 @@ class ResponseSurface(_PlannedLearner):
     def _update(self):
         results = self._told_results()
         ret = float(results.returns[0])
-        self.mixtures.append(self._played_mixture(results).tolist())
-        self.returns.append(ret)
-        del self.mixtures[:-self.memory], self.returns[:-self.memory]
+        self.mixtures = np.concatenate([self.mixtures, self._played_mixture(results)[None]])[-self.memory:]
+        self.returns = np.append(self.returns, ret)[-self.memory:]
         self.position += 1
         size = len(self._current_pass())
         m = self.n_controllers
@@ -948,7 +947,7 @@ class ResponseSurface(_PlannedLearner):
         """The maximiser of the fitted surface, or the best single controller if it is not
         significantly better (see the class notes)."""
         m = self.n_controllers
-        coef, cov = est.fit_response_surface(np.array(self.mixtures), np.array(self.returns))
+        coef, cov = est.fit_response_surface(self.mixtures, self.returns)
         if not (np.all(np.isfinite(coef)) and np.all(np.isfinite(cov))):
             raise DivergenceError('the response surface fit is not finite; update refused, mixture kept')
         best = est.maximise_on_simplex(*est.quadratic_form(coef, m))
@@ -962,16 +961,17 @@ class ResponseSurface(_PlannedLearner):
         return best if gain > self.confidence * sd else np.eye(m)[v]
 
     def _params_state(self):
-        return {'recommendation': self.recommendation.tolist(), 'mixtures': copy.deepcopy(self.mixtures),
-                'returns': list(self.returns), 'passes': self.passes, 'position': self.position}
+        return {'recommendation': self.recommendation.tolist(), 'mixtures': self.mixtures.tolist(),
+                'returns': self.returns.tolist(), 'passes': self.passes, 'position': self.position}
 
     def _load_params(self, params):
         self.recommendation = validate_probabilities(np.asarray(params['recommendation'], dtype=np.float64),
                                                      'checkpoint recommendation')
-        self.mixtures = [list(map(float, p)) for p in params['mixtures']]
-        self.returns = [float(r) for r in params['returns']]
-        if len(self.mixtures) != len(self.returns) or any(len(p) != self.n_controllers for p in self.mixtures):
-            raise ValueError('checkpoint mixtures and returns do not match')
+        mixtures = np.asarray(params['mixtures'], dtype=np.float64).reshape(-1, self.n_controllers)
+        returns = np.asarray(params['returns'], dtype=np.float64).reshape(-1)
+        if len(mixtures) != len(returns) or not (np.all(np.isfinite(mixtures)) and np.all(np.isfinite(returns))):
+            raise ValueError('checkpoint mixtures and returns do not match or are not finite')
+        self.mixtures, self.returns = mixtures, returns
         self.passes, self.position = int(params['passes']), int(params['position'])
 
 

@@ -179,7 +179,7 @@ def test_controller_advantages_are_bounded_and_consistent():
 
 # -- learners: names, ask/tell, checkpoints ------------------------------------------------------------
 
-NEW_NAMES = ('natural', 'exp3', 'ucb1', 'projection-free')
+NEW_NAMES = ('response-surface', 'natural', 'exp3', 'ucb1', 'projection-free')
 
 
 def test_every_rollout_estimator_name_builds_from_the_settings():
@@ -369,7 +369,8 @@ def play_like_the_mixer(learner, n_iterations, seed, T, dwell):
     return np.array(thetas)
 
 
-@pytest.mark.parametrize('name,dwell', [('natural', 1), ('natural', 2), ('ucb1', 1), ('exp3', 1),
+@pytest.mark.parametrize('name,dwell', [('response-surface', 1), ('response-surface', 2), ('natural', 1),
+                                        ('natural', 2), ('ucb1', 1), ('exp3', 1),
                                         ('projection-free', 1)])
 def test_mixer_tick_loop_reproduces_the_offline_runner(name, dwell):
     """The mixer's tick-by-tick play and the batched offline runner give the same theta, bit for bit."""
