@@ -147,7 +147,8 @@ SPECS = {
         'chain-mdp', 'chain_mdp', 1000, None,
         '10-state chain, K_1 hesitates at s_5, K_2 at s_6; (K_1 + K_2)/2 optimal (Sec. 6.3, Fig. 6)',
         {'final_probabilities': [0.5, 0.5], 'note': "closed forms: see the result's paper_chain_values"},
-        exact_learning_rate=10.0),
+        # the paper's GradEst, as the scenario files hold it (the library default is response-surface)
+        exact_learning_rate=10.0, defaults={'estimator': 'paper'}),
     'nonconcavity': ExperimentSpec(
         'nonconcavity', 'nonconcavity_mdp', 500, None,
         'Lemma C.1 MDP: V is non-concave in the mixture; K_2 (corner) optimal (Appendix C)',
