@@ -25,8 +25,10 @@ settings from the scenario files / a small tuned table, which favours them):
 * ``two-sided``, ``score``: today's best estimators, learning rate tuned per scenario (``TUNED``);
   ``two-sided`` shares the plant noise between +u and -u (offline only: a robot cannot);
   ``current_best`` is the better of the two per scenario;
-* ``natural``: :class:`improper_mixer.learners.NaturalPG` with the defaults of
-  :class:`improper_mixer.learners.LearnerSettings` (the new default; no plant common random numbers);
+* ``response-surface`` (NEW, the default estimator): :class:`improper_mixer.learners.ResponseSurface`
+  with the defaults of :class:`improper_mixer.learners.LearnerSettings` (no plant common random numbers);
+* ``natural``: :class:`improper_mixer.learners.NaturalPG` with its defaults in
+  :class:`improper_mixer.learners.LearnerSettings`;
 * ``exp3``, ``ucb1``, ``projection-free``: bandits over the controllers as arms, one per episode.
 
 Prints a table; ``--json`` prints one JSON object as the last line with, per scenario,
