@@ -15,6 +15,9 @@ plant nor the loop, so the offline batch runner and the ROS mixer node drive the
 * :class:`ProjectionFreePG`: Algorithm 2 for bandits-over-bandits, on the simplex directly.
 * :class:`NaturalPG`: natural policy gradient with per-tick credit, a learned baseline and an
   SNR-gated step (the ``natural`` estimator), one update per episode.
+* :class:`ResponseSurface` (``response-surface``, the default): the mixture as an experiment with
+  mixtures, a Scheffé quadratic fitted to episode returns on simplex-lattice designs, one episode
+  per update; its recommendation is the fitted maximiser, tested against the best single controller.
 * :class:`Exp3`, :class:`UCB1`: bandits over the controllers as arms, one controller per episode.
 
 An update whose gradient or new theta is not finite is refused (:class:`DivergenceError`) and

@@ -2,8 +2,8 @@
 
 Exact references: on a random 7-state MDP with 3 controllers and T = 2 ticks per episode the value
 of a mixture is exactly quadratic in p, V_2(p) = mu . r_p + gamma mu . P_p r_p (the controller of
-each tick is drawn afresh), so Scheffé's quadratic is the true model there; the paper's chain
-(gamma 0.9, T = 30) for convergence. Statistics use fixed seeds and state their tolerance
+each tick is drawn afresh), so Scheffé's quadratic is the true model there (also on a 2-tick MDP
+built to have an interior optimum, p = 0.75); the paper's chain (gamma 0.9, T = 30) for convergence. Statistics use fixed seeds and state their tolerance
 (4 standard errors of a mean of independent estimates).
 """
 from __future__ import annotations
@@ -144,22 +144,34 @@ def test_plans_follow_the_design_and_the_recommendation_starts_at_theta0():
     assert lr.episodes_per_update == 1 and np.all(np.isfinite(lr.theta))
 
 
-def test_two_tick_optimum_is_found():
-    """Where the true V is quadratic the recommendation converges to its exact maximiser."""
-    mdp, K, controllers = two_tick_problem()
-    lattice = est.simplex_lattice(3)
-    truth = np.linalg.solve(est.scheffe_features(lattice), [two_tick_value(mdp, K, p) for p in lattice])
-    p_star = est.maximise_on_simplex(*est.quadratic_form(truth, 3))
-    v_star = two_tick_value(mdp, K, p_star)
-    learners = [make_learner(3, 'response-surface', gamma=0.5, trial=t) for t in range(4)]
+def alternation_problem():
+    """A 2-tick MDP whose best mixture is interior: from s0, A pays 1 and goes to s1, B pays 0 and
+    goes to s2; then B pays 2 in s1 and A pays 2 in s2 (nothing otherwise). With gamma 0.5,
+    V_2(p) = p + 4 gamma p (1 - p) = 3p - 2p^2 for p = P(A): maximal at p = 0.75 (V = 1.125
+    against 1 for A alone and 0 for B alone)."""
+    from improper_mixer.exact import FiniteMDP
+    P = np.zeros((3, 2, 3))
+    P[0, 0, 1] = P[0, 1, 2] = 1.0
+    P[1, :, 1] = P[2, :, 2] = 1.0
+    r = np.array([[1.0, 0.0], [0.0, 2.0], [2.0, 0.0]])
+    mdp = FiniteMDP(P, r, np.array([1.0, 0.0, 0.0]), 0.5)
+    K = np.zeros((2, 3, 2))
+    K[0, :, 0] = K[1, :, 1] = 1.0
+    return mdp, K, [TabularController(n, K[m]) for m, n in enumerate('AB')]
+
+
+def test_interior_optimum_of_a_quadratic_value_is_found():
+    """Where the true V is quadratic with an interior maximum the recommendation converges to it."""
+    mdp, K, controllers = alternation_problem()
+    for p in (0.0, 0.3, 0.75, 1.0):
+        assert np.isclose(two_tick_value(mdp, K, np.array([p, 1 - p])), 3 * p - 2 * p * p)
+    learners = [make_learner(2, 'response-surface', gamma=0.5, trial=t) for t in range(4)]
     runner = OfflineRunner(mdp, controllers, 2, 0.5, seed=3, n_trials=4)
-    while runner.episodes_done.min() < 3000:
+    while runner.episodes_done.min() < 1500:
         runner.iterate(learners)
-    gaps = [v_star - two_tick_value(mdp, K, lr.probabilities) for lr in learners]
-    spread = two_tick_value(mdp, K, p_star) - min(two_tick_value(mdp, K, e) for e in np.eye(3))
-    print(f'\np* {np.round(p_star, 3)}, learned {[np.round(lr.probabilities, 3).tolist() for lr in learners]}, '
-          f'gaps {np.round(gaps, 5)} of a range {spread:.3f}')
-    assert np.all(np.array(gaps) <= 0.01 * spread)
+    learned = np.array([lr.probabilities[0] for lr in learners])
+    print(f'\nP(A) learned {np.round(learned, 3)} (optimum 0.75)')
+    assert np.all(np.abs(learned - 0.75) <= 0.05)
 
 
 def test_default_reaches_and_holds_the_chain_optimum():
