@@ -928,29 +928,34 @@ class ResponseSurface(_PlannedLearner):
     def _update(self):
         results = self._told_results()
         ret = float(results.returns[0])
-        self.mixtures = np.concatenate([self.mixtures, self._played_mixture(results)[None]])[-self.memory:]
-        self.returns = np.append(self.returns, ret)[-self.memory:]
-        self.position += 1
+        # everything is computed before anything changes: a refused fit leaves the learner as it was
+        mixtures = np.concatenate([self.mixtures, self._played_mixture(results)[None]])[-self.memory:]
+        returns = np.append(self.returns, ret)[-self.memory:]
+        position = self.position + 1
         size = len(self._current_pass())
         m = self.n_controllers
-        if self.passes == 0 and self.position == m:
+        recommendation = self.recommendation
+        if self.passes == 0 and position == m:
             # every controller played alone once: the best of them (the linear model's maximiser)
-            self.recommendation = np.eye(m)[int(np.argmax(self.returns[-m:]))]
-        block_end = self.position == size or (self.position == len(self.lattice) and self.passes > 0
-                                              and self._pass_is_global(self.passes))
+            recommendation = np.eye(m)[int(np.argmax(returns[-m:]))]
+        block_end = position == size or (position == len(self.lattice) and self.passes > 0
+                                         and self._pass_is_global(self.passes))
         if block_end:
-            self.recommendation = self._recommend()
-        if self.position == size:
-            self.passes += 1
-            self.position = 0
+            recommendation = self._recommend(mixtures, returns)
+        self.mixtures, self.returns, self.recommendation = mixtures, returns, recommendation
+        self.passes, self.position = (self.passes + 1, 0) if position == size else (self.passes, position)
         step = np.asarray(self.recommendation) - np.asarray(self._plan.probabilities[0])
         return self._finish_iteration(step, self.recommendation, self.theta, ret, 1)
 
-    def _recommend(self):
-        """The maximiser of the fitted surface, or the best single controller if it is not
-        significantly better (see the class notes)."""
+    def _recommend(self, mixtures, returns):
+        """The maximiser of the surface fitted to these episodes, or the best single controller if
+        it is not significantly better (see the class notes)."""
         m = self.n_controllers
-        coef, cov = est.fit_response_surface(self.mixtures, self.returns)
+        with np.errstate(over='ignore', invalid='ignore'):
+            try:
+                coef, cov = est.fit_response_surface(mixtures, returns)
+            except np.linalg.LinAlgError:
+                coef = cov = np.array([np.nan])
         if not (np.all(np.isfinite(coef)) and np.all(np.isfinite(cov))):
             raise DivergenceError('the response surface fit is not finite; update refused, mixture kept')
         best = est.maximise_on_simplex(*est.quadratic_form(coef, m))

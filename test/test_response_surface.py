@@ -277,3 +277,18 @@ def test_settings_are_validated_and_reach_the_mixer_parameters():
         learner_settings({'surface_radius': 2.0})
     with pytest.raises(ValueError, match="'surface_memory'"):
         learner_settings({'surface_memory': 0})
+
+
+def test_a_fit_that_overflows_is_refused_and_the_learner_kept():
+    from improper_mixer.learners import DivergenceError
+    lr = make_learner(2, 'response-surface')
+    for ret in (1.0, 2.0):
+        lr.ask()
+        lr.tell([ret])
+    before = json.dumps(lr.state_dict())
+    lr.ask()
+    with pytest.raises(DivergenceError, match='not finite'):
+        lr.tell([1e308])  # the fit squares the returns: not finite
+    assert json.dumps(lr.state_dict()) == before and np.all(np.isfinite(lr.probabilities))
+    rec = lr.tell([3.0])  # the same episode told again, with a return that fits
+    assert rec is not None and lr.iteration == 3 and len(lr.returns) == 3
