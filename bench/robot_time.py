@@ -25,8 +25,10 @@ settings from the scenario files / a small tuned table, which favours them):
 * ``two-sided``, ``score``: today's best estimators, learning rate tuned per scenario (``TUNED``);
   ``two-sided`` shares the plant noise between +u and -u (offline only: a robot cannot);
   ``current_best`` is the better of the two per scenario;
-* ``natural``: :class:`improper_mixer.learners.NaturalPG` with the defaults of
-  :class:`improper_mixer.learners.LearnerSettings` (the new default; no plant common random numbers);
+* ``response-surface`` (NEW, the default estimator): :class:`improper_mixer.learners.ResponseSurface`
+  with the defaults of :class:`improper_mixer.learners.LearnerSettings` (no plant common random numbers);
+* ``natural``: :class:`improper_mixer.learners.NaturalPG` with its defaults in
+  :class:`improper_mixer.learners.LearnerSettings`;
 * ``exp3``, ``ucb1``, ``projection-free``: bandits over the controllers as arms, one per episode.
 
 Prints a table; ``--json`` prints one JSON object as the last line with, per scenario,
@@ -56,8 +58,8 @@ from improper_mixer.rollout import OfflineRunner  # noqa: E402
 from sample_efficiency import two_queue_mixture_values  # noqa: E402
 
 SCENARIOS = ('queues-equal', 'queues-unequal', 'queues-lqf', 'path-graph', 'cartpole-asymmetric', 'chain-mdp')
-METHODS = ('paper', 'two-sided', 'score', 'natural', 'exp3', 'ucb1', 'projection-free')
-NEW = 'natural'
+METHODS = ('paper', 'two-sided', 'score', 'response-surface', 'natural', 'exp3', 'ucb1', 'projection-free')
+NEW = 'response-surface'
 P0 = (0.9, 0.1)
 #: today's estimators' learning rates, the best of a small sweep per scenario (favours them)
 TUNED = {
@@ -130,6 +132,10 @@ def method_settings(method, name):
                 'learning_rate': TUNED[name]['two-sided']}, True
     if method == 'score':
         return {**base, 'estimator': 'score', 'episodes': 10, 'learning_rate': TUNED[name]['score']}, False
+    if method == 'response-surface':
+        d = LearnerSettings()
+        return {**base, 'estimator': method, 'surface_radius': d.surface_radius,
+                'surface_confidence': d.surface_confidence, 'surface_memory': d.surface_memory}, False
     if method == 'natural':
         d = LearnerSettings()
         return {**base, 'estimator': 'natural', 'step_size': d.step_size, 'natural_episodes': d.natural_episodes,
