@@ -19,7 +19,7 @@ from .estimators import ROLLOUT_ESTIMATORS
 from .learners import LearnerSettings
 
 __all__ = ['ParameterSpec', 'MIXER_PARAMETERS', 'MIXER_DEFAULTS', 'DYNAMIC_PARAMETERS', 'ON_FINISH', 'REWARD_TYPES', 'MODES', 'INPUT_DEFAULTS', 'InputConfig',
-           'MixerConfig', 'learner_settings']
+           'MixerConfig', 'learner_settings', 'LEARNER_KEYS']
 
 MODES = ('lockstep', 'realtime')
 REWARD_TYPES = ('sensor_msgs/msg/JointState', 'std_msgs/msg/Float64', 'std_msgs/msg/Float32')
@@ -249,6 +249,14 @@ class MixerConfig:
         if cfg.resume and not cfg.checkpoint_path:
             raise ValueError("parameter 'resume' is true but 'checkpoint_path' is empty")
         return cfg
+
+
+#: The mixer parameters that configure its learner (:func:`learner_settings` reads them) plus the
+#: run's length and files: what a fleet's learner node takes (improper_mixer.learner_node).
+LEARNER_KEYS = ('controllers', 'estimator', 'learning_rate', 'runs', 'rollouts', 'alpha', 'rescale', 'episodes',
+                'step_size', 'natural_episodes', 'window', 'max_kl', 'momentum', 'reuse', 'exploration',
+                'surface_radius', 'surface_confidence', 'surface_memory', 'gamma', 'episode_length', 'dwell_ticks',
+                'seed', 'iterations', 'theta0', 'theta', 'result_path', 'checkpoint_path', 'resume')
 
 
 def learner_settings(params: dict, n_controllers: int | None = None) -> LearnerSettings:

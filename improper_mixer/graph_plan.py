@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import yaml
 
-from .config import MIXER_DEFAULTS
+from .config import LEARNER_KEYS, MIXER_DEFAULTS
 
 __all__ = ['PlannedNode', 'GraphPlan', 'plan_graph', 'plan_fleet', 'namespace_of', 'parse_set', 'coerce_like',
            'LEARNER_KEYS']
@@ -235,13 +235,6 @@ def plan_graph(sc, *, namespace: str | None = None, shared: dict | None = None, 
                                  kind=kind.kind))
     nodes.append(PlannedNode('mixer', 'mixer', 'mixer', params_for('mixer', sc.mixer, 'mixer')))
     return GraphPlan(sc, namespace, nodes)
-
-
-#: The mixer-section keys the fleet's learner node takes (improper_mixer.learner_node.LEARNER_NODE_KEYS).
-LEARNER_KEYS = ('controllers', 'estimator', 'learning_rate', 'runs', 'rollouts', 'alpha', 'rescale', 'episodes',
-                'step_size', 'natural_episodes', 'window', 'max_kl', 'momentum', 'reuse', 'exploration', 'gamma',
-                'episode_length', 'dwell_ticks', 'seed', 'iterations', 'theta0', 'theta', 'result_path',
-                'checkpoint_path', 'resume')
 
 
 def plan_fleet(sc, n_groups: int, *, namespace: str | None = None, shared: dict | None = None,

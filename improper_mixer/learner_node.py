@@ -38,7 +38,7 @@ from rclpy.task import Future
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 
-from .config import MIXER_PARAMETERS, MixerConfig
+from .config import LEARNER_KEYS, MIXER_PARAMETERS, MixerConfig
 from .files import atomic_write_json
 from .fleet import (GROUP_TIMEOUT_S, THETA_PERIOD_S, FleetLearner, plan_message, read_result, read_status,
                     theta_message)
@@ -47,10 +47,7 @@ from .ros_util import LATCHED_QOS, STREAM_QOS, check_known_parameters, check_par
 __all__ = ['LearnerNode', 'LEARNER_NODE_KEYS', 'main']
 
 #: The mixer parameters that mean the same for the learner node (everything else is per group).
-LEARNER_NODE_KEYS = ('controllers', 'estimator', 'learning_rate', 'runs', 'rollouts', 'alpha', 'rescale', 'episodes',
-                     'step_size', 'natural_episodes', 'window', 'max_kl', 'momentum', 'reuse', 'exploration', 'gamma',
-                     'episode_length', 'dwell_ticks', 'seed', 'iterations', 'theta0', 'theta', 'result_path',
-                     'checkpoint_path', 'resume')
+LEARNER_NODE_KEYS = LEARNER_KEYS
 #: After finishing, exit once no group has said anything for QUIET_S (they stop when they hear it
 #: has finished; a busy group still sends its status every second), or after LINGER_S.
 QUIET_S = 2.5

@@ -201,7 +201,7 @@ def known_parameters(sc: Scenario, node: str, params: dict | None = None) -> set
     """
     known = set(ROS_NODE_PARAMETERS)
     if node == 'learner':  # a fleet's learner node (improper_mixer.learner_node)
-        from .graph_plan import LEARNER_KEYS
+        from .config import LEARNER_KEYS
         return known | set(LEARNER_KEYS) | {'group_timeout', 'wait_for_groups', 'wait_for_observers'}
     if node == 'mixer':
         known |= set(MIXER_DEFAULTS)

@@ -8,8 +8,9 @@ bash "$root/scripts/setup.sh"
 # shellcheck disable=SC1091
 . "$root/scripts/env.sh"
 cd "$root"
-# Fast graph settings (README, Results): the score estimator learns LQF within ~50k ticks.
+# The default estimator (README, "Learning in robot time"): response-surface finds LQF within a few
+# hundred ticks; 300 updates (9,000 ticks) show that it holds.
 scenario="${1:-queues-lqf}"
 if [ $# -gt 0 ]; then shift; fi
-if [ $# -eq 0 ]; then set -- --estimator score --learning-rate 0.03 --episodes 10 --iterations 170; fi
+if [ $# -eq 0 ]; then set -- --estimator response-surface --iterations 300; fi
 exec improper-mixer-run "$scenario" --out "$root/results/$scenario" "$@"
