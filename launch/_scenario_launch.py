@@ -30,7 +30,8 @@ ARGUMENTS = (
     ('params_file', '', "the scenario file to plan the graph from ('' = config/<scenario>.yaml)"),
     ('namespace', '', "the graph's namespace ('' = /<scenario_with_underscores>)"),
     ('use_sim_time', 'true', "the controllers, the mixer and the recorder run on the plant's /clock"),
-    ('estimator', '', 'gradient estimator of the mixer: paper, two-sided or score'),
+    ('estimator', '', 'estimator of the mixer: response-surface, paper, two-sided, score, natural, exp3, ucb1 or '
+                      'projection-free'),
     ('learning_rate', '', 'step size eta of the mixer'),
     ('episodes', '', 'episodes per update (score estimator)'),
     ('runs', '', 'GradEst #runs'),
