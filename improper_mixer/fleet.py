@@ -24,8 +24,9 @@ offline runner's global episode index): the group's mixer passes it in the plant
 (``plant/reset_episode``), so a plant never draws from how many resets it has seen.
 
 Faults
-    A group silent for ``group_timeout`` (it sends its status every second) loses its plan, which
-    goes to the next idle group with ``attempt`` + 1; a result whose attempt is not the current
+    A group silent for ``group_timeout`` (it sends its status every second), or one that says it
+    is leaving (it finished, or was stopped), loses its plan, which goes to the next idle group with
+    ``attempt`` + 1; a result whose attempt is not the current
     one (the late result of a reassigned plan), of another learner session (a learner that was
     restarted) or of an index already in, is ignored and counted. A group that asks for work while
     holding a plan (it lost the message, or restarted) is sent the same plan again.
@@ -197,9 +198,9 @@ def read_theta(text: str) -> dict:
     return d
 
 
-def status_message(group: str, idle: bool, done, paused: bool = False) -> str:
+def status_message(group: str, idle: bool, done, paused: bool = False, leaving: bool = False) -> str:
     return json.dumps({'group': group, 'idle': bool(idle), 'done': None if done is None else list(done),
-                       'paused': bool(paused)})
+                       'paused': bool(paused), 'leaving': bool(leaving)})
 
 
 def read_status(text: str) -> dict:
@@ -295,9 +296,15 @@ class FleetLearner:
         return index
 
     # -- events -------------------------------------------------------------------------------
-    def on_status(self, group: str, idle: bool, done, now: int, paused: bool = False) -> list:
+    def on_status(self, group: str, idle: bool, done, now: int, paused: bool = False, leaving: bool = False) -> list:
         """A group's status (``done``: the ident of the last plan it finished, or None; ``paused``:
-        it is locked, stalled or paused, and its plan waits); returns the plans to send ([] or one)."""
+        it is locked, stalled or paused, and its plan waits; ``leaving``: it stops, and its plan, if
+        any, goes to another group now); returns the plans to send."""
+        if leaving:
+            self._release(group)
+            for table in (self.last_seen, self.idle, self.paused_since):
+                table.pop(group, None)
+            return self.assign_idle()
         self.last_seen[group] = now
         if paused:
             self.paused_since.setdefault(group, now)
@@ -474,10 +481,11 @@ class FleetClient:
         """Heard from the learner before, but not for learner_timeout."""
         return self.last_heard is not None and self.clock() - self.last_heard > self.learner_timeout_ns
 
-    def status(self, paused: bool = False) -> str:
-        """Idle (no plan under way: a request for work) or busy, the last plan finished, and
-        whether the mixer is paused (locked, stalled)."""
-        return status_message(self.group, self.current is None and self.offered is None, self.last_done, paused)
+    def status(self, paused: bool = False, leaving: bool = False) -> str:
+        """Idle (no plan under way: a request for work) or busy, the last plan finished, whether
+        the mixer is paused (locked, stalled) and whether it is leaving (finished or stopped)."""
+        return status_message(self.group, self.current is None and self.offered is None, self.last_done, paused,
+                              leaving)
 
     # -- what the node feeds in ---------------------------------------------------------------
     def on_plan(self, plan: FleetPlan) -> bool:

@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from std_msgs.msg import String
 
 from .fleet import STATUS_PERIOD_S, FleetClient, read_plan, read_theta
@@ -45,6 +46,7 @@ class FleetLink:
         self.mine = {'controllers': list(cfg.controllers), 'episode_length': cfg.episode_length,
                      'gamma': cfg.learner.gamma, 'seed': cfg.learner.seed, 'dwell_ticks': cfg.dwell_ticks}
         self.mixer = None
+        self._left = False
 
     def connect(self, mixer) -> None:
         node = self.node
@@ -77,11 +79,23 @@ class FleetLink:
         if self.client.on_plan(plan) and not self.mixer.done:
             self.mixer.on_plan()
 
+    def leave(self, timeout_s: float = 0.5) -> None:
+        """Say this group stops (its plan, if any, goes to another group at once), and give the
+        message a moment to be delivered before the node goes."""
+        if self._left:
+            return
+        self._left = True
+        self.pub_status.publish(String(data=self.client.status(leaving=True)))
+        try:
+            self.pub_status.wait_for_all_acked(Duration(seconds=timeout_s))
+        except Exception:  # noqa: BLE001 - a context already shut down: nothing more to deliver
+            pass
+
     def _on_status_timer(self) -> None:
         # nothing before the mixer has started (a group still waiting for its own graph must not
         # be given work it cannot play) or after it has ended
         phase = self.mixer.phase
-        if phase is Phase.WAITING or self.mixer.done:
+        if phase is Phase.WAITING or self.mixer.done or self._left:
             return
         paused = phase in (Phase.LOCKED, Phase.STALLED, Phase.PAUSED)
         self.pub_status.publish(String(data=self.client.status(paused)))

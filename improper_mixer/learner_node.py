@@ -18,7 +18,7 @@ Topics (std_msgs/String JSON unless said otherwise; names under the node, ``/<ns
 Checkpoint (``checkpoint_path``, the mixer's format) after every update; ``resume: true`` replays the
 interrupted iteration in full (plans of the old session are void: their results are ignored).
 Once the ``iterations`` are made it says so on ``~/theta`` (``finished``), writes ``result_path``
-and exits 0 once the groups have gone quiet (:data:`QUIET_S`; at most :data:`LINGER_S`).
+and exits 0 once every group has left or gone quiet (:data:`QUIET_S`; at most :data:`LINGER_S`).
 """
 from __future__ import annotations
 
@@ -48,8 +48,9 @@ __all__ = ['LearnerNode', 'LEARNER_NODE_KEYS', 'main']
 
 #: The mixer parameters that mean the same for the learner node (everything else is per group).
 LEARNER_NODE_KEYS = LEARNER_KEYS
-#: After finishing, exit once no group has said anything for QUIET_S (they stop when they hear it
-#: has finished; a busy group still sends its status every second), or after LINGER_S.
+#: After finishing, exit once every group has left (they stop when they hear it has finished, and
+#: say so) or none has said anything for QUIET_S (a busy group sends its status every second), or
+#: after LINGER_S.
 QUIET_S = 2.5
 LINGER_S = 30.0
 OK, WARN, ERROR = 0, 1, 2
@@ -163,8 +164,16 @@ class LearnerNode(Node):
         if d['group'] not in self._groups_seen:
             self._groups_seen.add(d['group'])
             self._log('info', f'group {d["group"]} joined ({len(self._groups_seen)} so far)')
+        if d.get('leaving'):
+            self._groups_seen.discard(d['group'])
+            if self._finished_at is None:
+                self._log('info', f'group {d["group"]} left' + (
+                    f': its plan {self.fleet.holding[d["group"]]} goes to another group'
+                    if d['group'] in self.fleet.holding else ''))
         self._send(self.fleet.on_status(d['group'], d['idle'], d.get('done'), time.monotonic_ns(),
-                                        bool(d.get('paused', False))))
+                                        bool(d.get('paused', False)), bool(d.get('leaving', False))))
+        if self._finished_at is not None and not self.fleet.live_groups() and not self.done.done():
+            self.done.set_result(True)  # the last group has left
 
     def _on_result(self, msg):
         self._last_group_message = time.monotonic()
@@ -240,7 +249,7 @@ class LearnerNode(Node):
         if self._finished_at is not None and not self.done.done():
             # the groups stop when they hear it has finished; a recorder may listen on: not counted
             quiet = time.monotonic() - self._last_group_message > QUIET_S
-            if quiet or time.monotonic() - self._finished_at > LINGER_S:
+            if quiet or not self.fleet.live_groups() or time.monotonic() - self._finished_at > LINGER_S:
                 self.done.set_result(True)
 
     def _finish(self):

@@ -415,6 +415,8 @@ class MixerNode(MixerParameters, Node):
         return '; '.join(found)
 
     def finished(self, ok):
+        if self.fleet is not None and self.mixer.phase is not Phase.WAITING:
+            self.fleet.leave()
         if not self.done.done():
             self.done.set_result(ok)
 
@@ -468,6 +470,8 @@ def main(args=None):
     finally:
         if not node.mixer.done:
             node.write_result()  # interrupted: keep what was learned
+            if node.fleet is not None and node.mixer.phase is not Phase.WAITING:
+                node.fleet.leave()  # its plan goes to another group now, not after group_timeout
         node.get_logger().info(f'mixer stopped after {time.monotonic() - t0:.1f} s, {node.mixer.ticks} ticks')
         node.destroy_node()
         rclpy.try_shutdown()

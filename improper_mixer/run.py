@@ -792,6 +792,10 @@ class ProcessGraph:
                 # until the end); see :data:`SEQUENTIAL_STOP` for why not all at once
                 self.stop([main])
                 group_mixers = [s.key for s in self.plan if s.role == 'mixer' and s.key != main]
+                finishing = [n for n in group_mixers if self.procs[n].poll() is None]
+                if finishing and self.procs[main].returncode == 0:
+                    # a learner that finished has told its groups: they are on their way out
+                    self._wait(finishing, STOP_GRACE, time.monotonic())
                 if group_mixers:
                     self.stop(group_mixers)
                 rest = [n for n in reversed(names) if n != main and n not in group_mixers]

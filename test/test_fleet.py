@@ -313,3 +313,13 @@ def test_a_group_paused_too_long_gives_its_plan_back_but_stays_a_group():
     [b] = fl.on_status('/b', True, None, 4 * S)
     assert (b.index, b.attempt) == (0, 1)
     assert not fl.on_result(_result(exp, a), 5 * S)[0]                    # played after the unlock: ignored
+
+
+def test_a_group_that_leaves_gives_its_plan_to_another_at_once():
+    exp, fl = _learner(episodes=2)
+    [a] = fl.on_status('/a', True, None, 0)
+    assert fl.on_status('/b', True, None, 0)[0].index == 1
+    fl.on_result(_result(exp, fl._plan(1, '/b')), 0)               # /b is idle again, waiting
+    plans = fl.on_status('/a', False, None, S, leaving=True)         # /a stops (SIGINT) holding plan 0
+    assert [(p.group, p.index, p.attempt) for p in plans] == [('/b', 0, 1)]
+    assert fl.live_groups() == ['/b']
