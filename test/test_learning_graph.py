@@ -1,8 +1,8 @@
 """Learning through the real ROS 2 graph (separate processes): the paper's behaviours come out.
 
-Settings are the fast graph-compatible ones found offline (README, Results): the score estimator
-with reward-to-go, 10 episodes per update. Seeds are fixed; the tolerances are the acceptance
-criteria of the graph issue.
+Settings are the fast graph-compatible ones found offline (README, Results): the default
+response-surface estimator for queues-lqf, the score estimator with reward-to-go elsewhere. Seeds are
+fixed; the tolerances are the acceptance criteria of the graph issue.
 """
 from __future__ import annotations
 
@@ -24,14 +24,17 @@ def _run(tmp_path, install_exe, scenario, *args, timeout=240):
 
 
 def test_queues_lqf_learns_longest_queue_first(ros_domain, install_exe, tmp_path):
-    # Twice the README demo's step size in half its updates (25,500 ticks, half the suite's longest
-    # test). Offline, trial 0 of this seed ends at LQF 0.962; over 8 trials 0.967 (std 0.021).
-    r = _run(tmp_path, install_exe, 'queues-lqf', '--estimator', 'score', '--learning-rate', '0.06',
-             '--episodes', '10', '--iterations', '85', '--seed', '0')
+    # The README demo's estimator (the default, response-surface), a third of its updates: offline,
+    # LQF >= 0.9 from update 3 (90 ticks) on, for 10 of 10 seeds (bench/robot_time.py).
+    r = _run(tmp_path, install_exe, 'queues-lqf', '--estimator', 'response-surface', '--iterations', '100',
+             '--seed', '0')
     p = dict(zip(r['controllers'], r['final_probabilities']))
     print('queues-lqf through the graph:', p, 'ticks', r['ticks'], file=sys.stderr)
     assert p['lqf'] > 0.9
-    assert r['ticks'] == 85 * 10 * 30
+    assert r['ticks'] == 100 * 30
+    first = next(i for i, q in enumerate(r['probability_history']) if q[r['controllers'].index('lqf')] >= 0.9)
+    assert all(q[r['controllers'].index('lqf')] >= 0.9 for q in r['probability_history'][first:])
+    assert first * 30 <= 5000   # the robot-time issue's target through the graph
 
 
 def test_queues_equal_stays_at_the_even_mixture(ros_domain, install_exe, tmp_path):
