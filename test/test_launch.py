@@ -91,6 +91,8 @@ def test_every_launch_file_declares_the_arguments_and_uses_the_helper():
     assert {'estimator', 'learning_rate', 'episodes', 'runs', 'rollouts', 'params_file', 'namespace',
             'use_sim_time', 'iterations', 'seed', 'result_path', 'record'} <= set(names)
     for f in sorted((ROOT / 'launch').glob('*.launch.py')):
+        if f.name == 'fleet.launch.py':  # not a scenario's: launch/_fleet_launch.py (test_fleet_launch.py)
+            continue
         tree = ast.parse(f.read_text())
         calls = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, 'attr', '') == 'generate']
         assert len(calls) == 1 and calls[0].args[0].value == f.name[:-len('.launch.py')], f.name
