@@ -19,7 +19,9 @@ the first update made with all N groups live to the last update, so graph start-
 staggered start are left out. ``ticks_per_s`` = plant ticks of the window's updates (every
 queues-equal episode is ``episode_length`` ticks: ticks per update = result ticks / updates) over
 the window's seconds, summed over all groups; ``updates_per_min`` likewise.
-``<mode>_speedup_<N>`` = ticks_per_s(N) / ticks_per_s(1) of the same mode and run.
+``<mode>_speedup_<N>`` = ticks_per_s(N) / ticks_per_s(1) of the same mode and run. Lockstep is
+measured ``--lockstep-repeats`` times per N (round robin over N) and the best repeat of each N
+counts: on a machine shared with other work the least disturbed one is the graph's own speed.
 
 Where the learner saturates (offline, no ROS): the time the learner node spends per episode result
 (:func:`improper_mixer.fleet.read_result` + :meth:`FleetLearner.on_result`, whose last result of
@@ -29,12 +31,17 @@ std_msgs/String from a publisher to a subscription in one process (one publish a
 the node adds per result). A fleet of R robots at ``rate`` Hz with episodes of L ticks sends
 R * rate / L results per second.
 
+Each run also records, over the same window, the CPU its processes got (``run_cores``: their CPU
+seconds per second, sampled from /proc every 0.25 s) and what the rest of the machine took meanwhile
+(``others_cores``, from /proc/stat; the bench's own sampling is in it): the machine is shared, and
+lockstep throughput is CPU-bound.
+
 Prints a table; ``--json`` prints one JSON object as the last line: ``realtime_speedup_<N>``,
 ``lockstep_speedup_<N>``, ``<mode>_ticks_per_s_<N>``, ``<mode>_updates_per_min_<N>``, the per-run
 details under ``runs``, the load averages and the saturation figures under ``learner``.
 
 Usage: python bench/fleet_scaling.py [--quick] [--plants 1,2,4,8] [--modes realtime,lockstep]
-[--episodes 16] [--keep DIR] [--json]
+[--episodes 16] [--lockstep-repeats 2] [--keep DIR] [--no-saturation] [--json]
 """
 from __future__ import annotations
 
@@ -73,6 +80,8 @@ REALTIME_SETS = ('plant.mode=realtime', f'plant.rate={RATE_HZ}', f'plant.dt={1.0
                  f'mixer.rate={RATE_HZ}')
 #: a run's deadline (improper-mixer-run --timeout), s
 RUN_TIMEOUT_S = 300.0
+#: how often the CPU of the run and of the machine is sampled, s
+SAMPLE_S = 0.25
 #: the fleet sizes and episode lengths of the paper estimate
 FLEET_ROBOTS = 100
 EPISODE_LENGTHS = (30, 200, 1000)
@@ -110,6 +119,52 @@ def learning_window(log_text: str, n_groups: int) -> dict:
             'joined_s': (max(joined) - min(joined)) if joined else None}
 
 
+def cpu_jiffies() -> tuple:
+    """(busy, total) jiffies of the whole machine since boot (/proc/stat), or (0, 0) elsewhere."""
+    try:
+        with open('/proc/stat') as f:
+            fields = [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return 0, 0
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
+    return sum(fields) - idle, sum(fields)
+
+
+def tree_cpu_s(root: int) -> float:
+    """User + system CPU seconds of process ``root`` and every live descendant (with what each has
+    reaped of its own children), from /proc; 0 where /proc is not there."""
+    procs = {}
+    try:
+        names = os.listdir('/proc')
+    except OSError:
+        return 0.0
+    for name in names:
+        if not name.isdigit():
+            continue
+        try:
+            with open(f'/proc/{name}/stat') as f:
+                text = f.read()
+        except OSError:
+            continue
+        rest = text[text.rindex(')') + 2:].split()   # from field 3 (state) on
+        procs[int(name)] = (int(rest[1]), sum(int(x) for x in rest[11:15]))  # ppid; utime stime cutime cstime
+    children: dict = {}
+    for pid, (ppid, _) in procs.items():
+        children.setdefault(ppid, []).append(pid)
+    total, stack = 0, [root]
+    while stack:
+        pid = stack.pop()
+        if pid in procs:
+            total += procs[pid][1]
+            stack += children.get(pid, [])
+    return total / os.sysconf('SC_CLK_TCK')
+
+
+def _at(samples: list, t: float) -> tuple:
+    """The sample (time, run cpu s, machine busy, machine total) nearest to time ``t``."""
+    return min(samples, key=lambda smp: abs(smp[0] - t))
+
+
 def run_fleet(mode: str, n_groups: int, iterations: int, episodes: int, out: pathlib.Path, seed: int = 0) -> dict:
     """One ``improper-mixer-run --plants N`` of this checkout; its learning-phase throughput."""
     exe = ROOT / 'install' / 'improper_mixer' / 'lib' / 'improper_mixer' / 'improper-mixer-run'
@@ -125,12 +180,26 @@ def run_fleet(mode: str, n_groups: int, iterations: int, episodes: int, out: pat
     script = f'. {shlex.quote(str(ROOT / "scripts" / "env.sh"))} && exec ' + ' '.join(shlex.quote(c) for c in cmd)
     load = os.getloadavg()[0]
     t_start = time.time()
-    proc = subprocess.run(['bash', '-c', script], capture_output=True, text=True, timeout=RUN_TIMEOUT_S + 60)
+    samples = []   # (time, the run's CPU s, machine busy jiffies, machine total jiffies) every SAMPLE_S
+    with tempfile.TemporaryFile('w+') as stdout, subprocess.Popen(['bash', '-c', script], stdout=stdout,
+                                                                    stderr=subprocess.STDOUT, text=True) as proc:
+        try:
+            while proc.poll() is None:
+                if time.time() - t_start > RUN_TIMEOUT_S + 60:
+                    proc.kill()
+                    raise BenchError(f'{mode} N={n_groups}: improper-mixer-run did not end within its timeout')
+                samples.append((time.time(), tree_cpu_s(proc.pid), *cpu_jiffies()))
+                time.sleep(SAMPLE_S)
+        except BaseException:
+            proc.kill()
+            raise
+        stdout.seek(0)
+        output = stdout.read()
     wall = time.time() - t_start
     log = out / 'logs' / 'learner.log'
     result_file = out / 'result.json'
     if not log.exists() or not result_file.exists():
-        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ['no output']
+        tail = output.strip().splitlines()[-1:] or ['no output']
         raise BenchError(f'{mode} N={n_groups}: no learner log or result (exit {proc.returncode}): {tail[0]}')
     result = json.loads(result_file.read_text())
     made = int(result.get('iterations') or 0)
@@ -140,6 +209,10 @@ def run_fleet(mode: str, n_groups: int, iterations: int, episodes: int, out: pat
     window = learning_window(log.read_text(), n_groups)
     ticks_per_update = int(result['ticks']) / made
     seconds = window['t1'] - window['t0']
+    # the CPU the run's processes got during the window (cores) and what the rest of the machine took
+    a, b = _at(samples, window['t0']), _at(samples, window['t1'])
+    run_cores = (b[1] - a[1]) / (b[0] - a[0]) if b[0] > a[0] else None
+    machine_cores = (os.cpu_count() or 1) * (b[2] - a[2]) / (b[3] - a[3]) if b[3] > a[3] else None
     group_ticks = []
     for i in range(n_groups):
         g = out / 'groups' / f'group_{i}.json'
@@ -154,6 +227,9 @@ def run_fleet(mode: str, n_groups: int, iterations: int, episodes: int, out: pat
         'groups_join_spread_s': None if window['joined_s'] is None else round(window['joined_s'], 2),
         'group_ticks': group_ticks, 'wall_s': round(wall, 1), 'exit_code': proc.returncode,
         'nonzero_exit_codes': failed, 'load_before': round(load, 2),
+        'run_cores': None if run_cores is None else round(run_cores, 2),
+        'machine_busy_cores': None if machine_cores is None else round(machine_cores, 2),
+        'others_cores': None if None in (machine_cores, run_cores) else round(max(0.0, machine_cores - run_cores), 2),
     }
 
 
@@ -251,15 +327,20 @@ def rclpy_string_rate(payload_bytes: int, messages: int = 2000, batch: int = 50)
 
 
 # -- report ---------------------------------------------------------------------------------------
-def table(runs: list, speedups: dict) -> str:
+def table(runs: list, speedups: dict, best: dict) -> str:
+    """Every run, one line; ``*`` marks the repeat the speedups are computed from."""
     lines = [f'{"mode":9} {"N":>2} {"ticks/s":>9} {"upd/min":>8} {"speedup":>8} {"target":>7} {"window":>12} '
-             f'{"load":>5} {"wall s":>7}  group ticks']
+             f'{"load":>5} {"cores":>5} {"others":>6} {"wall s":>7}  group ticks']
     for r in runs:
-        s = speedups.get(f'{r["mode"]}_speedup_{r["plants"]}')
+        chosen = best.get((r['mode'], r['plants'])) is r
+        s = speedups.get(f'{r["mode"]}_speedup_{r["plants"]}') if chosen else None
         target = 0.9 * r['plants'] if r['mode'] == 'realtime' else (1.5 if r['plants'] == 2 else None)
+        cores = '' if r['run_cores'] is None else f'{r["run_cores"]:.2f}'
+        others = '' if r['others_cores'] is None else f'{r["others_cores"]:.2f}'
         lines.append(f'{r["mode"]:9} {r["plants"]:>2} {r["ticks_per_s"]:9.1f} {r["updates_per_min"]:8.1f} '
                      f'{"" if s is None else f"{s:.2f}x":>8} {"" if target is None else f"{target:.1f}x":>7} '
-                     f'{r["window_updates"]:>3} in {r["window_s"]:5.1f}s {r["load_before"]:5.2f} {r["wall_s"]:7.1f}  '
+                     f'{r["window_updates"]:>3} in {r["window_s"]:5.1f}s {r["load_before"]:5.2f} {cores:>5} '
+                     f'{others:>6} {r["wall_s"]:7.1f}{"*" if chosen and len(runs) > len(best) else " "} '
                      f'{r["group_ticks"]}' + (f'  exit {r["exit_code"]} {r["nonzero_exit_codes"]}'
                                               if r['exit_code'] else ''))
     return '\n'.join(lines)
@@ -271,6 +352,8 @@ def main(argv=None) -> int:
     ap.add_argument('--plants', help='comma-separated fleet sizes (default 1,2,4,8; --quick 1,2)')
     ap.add_argument('--modes', default=','.join(MODES), help='comma-separated: realtime, lockstep')
     ap.add_argument('--episodes', type=int, help='episodes per update (default 16; --quick 8)')
+    ap.add_argument('--lockstep-repeats', type=int, help='lockstep runs per N, round robin; the best counts '
+                    '(default 2; --quick 1)')
     ap.add_argument('--keep', help='keep every run\'s output under this directory')
     ap.add_argument('--no-saturation', dest='saturation', action='store_false',
                     help='skip the offline learner timing and the rclpy probe')
@@ -288,6 +371,11 @@ def main(argv=None) -> int:
               f'(the reference); got {args.modes!r} {plants}', file=sys.stderr)
         return 2
     episodes = args.episodes or (8 if args.quick else 16)
+    if args.lockstep_repeats is None:
+        args.lockstep_repeats = 1 if args.quick else 2
+    if args.lockstep_repeats < 1:
+        print(f'fleet_scaling: error: --lockstep-repeats must be positive, got {args.lockstep_repeats}', file=sys.stderr)
+        return 2
     if episodes < 1:
         print(f'fleet_scaling: error: --episodes must be positive, got {episodes}', file=sys.stderr)
         return 2
@@ -298,29 +386,42 @@ def main(argv=None) -> int:
     runs = []
     try:
         for mode in modes:
-            for n in plants:
-                iterations = ITERATIONS[mode][1 if args.quick else 0].get(n, 6 if args.quick else 10)
-                print(f'[fleet_scaling] {mode} N={n}: {iterations} updates of {episodes} episodes '
-                      f'(load {os.getloadavg()[0]:.2f})', file=sys.stderr, flush=True)
-                try:
-                    runs.append(run_fleet(mode, n, iterations, episodes, base / f'{mode}_{n}'))
-                except BenchError as exc:
-                    print(f'[fleet_scaling] {exc}', file=sys.stderr, flush=True)
-                    out.setdefault('errors', []).append(str(exc))
+            repeats = args.lockstep_repeats if mode == 'lockstep' else 1
+            for repeat in range(repeats):   # round robin over N: a burst of load elsewhere hits one N once
+                for n in plants:
+                    iterations = ITERATIONS[mode][1 if args.quick else 0].get(n, 6 if args.quick else 10)
+                    print(f'[fleet_scaling] {mode} N={n}: {iterations} updates of {episodes} episodes '
+                          f'(load {os.getloadavg()[0]:.2f})', file=sys.stderr, flush=True)
+                    try:
+                        r = run_fleet(mode, n, iterations, episodes, base / f'{mode}_{n}_{repeat}')
+                    except BenchError as exc:
+                        print(f'[fleet_scaling] {exc}', file=sys.stderr, flush=True)
+                        out.setdefault('errors', []).append(str(exc))
+                        continue
+                    r['repeat'] = repeat
+                    runs.append(r)
     finally:
         if keep is None:
             shutil.rmtree(base, ignore_errors=True)
-    speedups = {}
+    # per mode and N the best of its repeats: on a shared machine the least disturbed one
+    best = {}
     for r in runs:
-        ref = next((x for x in runs if x['mode'] == r['mode'] and x['plants'] == 1), None)
-        out[f'{r["mode"]}_ticks_per_s_{r["plants"]}'] = round(r['ticks_per_s'], 2)
-        out[f'{r["mode"]}_updates_per_min_{r["plants"]}'] = round(r['updates_per_min'], 2)
+        key = (r['mode'], r['plants'])
+        if key not in best or r['ticks_per_s'] > best[key]['ticks_per_s']:
+            best[key] = r
+    speedups = {}
+    for (mode, n), r in best.items():
+        ref = best.get((mode, 1))
+        out[f'{mode}_ticks_per_s_{n}'] = round(r['ticks_per_s'], 2)
+        out[f'{mode}_updates_per_min_{n}'] = round(r['updates_per_min'], 2)
+        if r['run_cores']:
+            out[f'{mode}_ticks_per_cpu_s_{n}'] = round(r['ticks_per_s'] / r['run_cores'], 1)
         if ref is not None:
-            speedups[f'{r["mode"]}_speedup_{r["plants"]}'] = r['ticks_per_s'] / ref['ticks_per_s']
+            speedups[f'{mode}_speedup_{n}'] = r['ticks_per_s'] / ref['ticks_per_s']
     out.update({k: round(v, 3) for k, v in speedups.items()})
     out['runs'] = runs
     out['load_at_end'] = list(os.getloadavg())
-    print(table(runs, speedups))
+    print(table(runs, speedups, best))
     if args.saturation:
         caps = [learner_capacity(L, episodes=episodes) for L in EPISODE_LENGTHS]
         try:
