@@ -370,7 +370,7 @@ def main(argv=None) -> int:
         print(f'fleet_scaling: error: --modes are {", ".join(MODES)} and --plants positive and holding 1 '
               f'(the reference); got {args.modes!r} {plants}', file=sys.stderr)
         return 2
-    episodes = args.episodes or (8 if args.quick else 16)
+    episodes = args.episodes if args.episodes is not None else (8 if args.quick else 16)
     if args.lockstep_repeats is None:
         args.lockstep_repeats = 1 if args.quick else 2
     if args.lockstep_repeats < 1:
