@@ -27,6 +27,7 @@ setup(
             # ROS executables (ros2 run improper_mixer <name>)
             'mixer = improper_mixer.mixer_node:main',
             'learner = improper_mixer.learner_node:main',  # the fleet's learner (improper_mixer.fleet)
+            'fleet_group = improper_mixer.group_process:main',  # one fleet group in one process
             'replay = improper_mixer.bag.replay:main',
             'recorder = improper_mixer.bag.recorder:main',
             'cartpole_sim = sim_nodes.cartpole_node:main',

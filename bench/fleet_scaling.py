@@ -1,17 +1,19 @@
 #!/usr/bin/env python3
 """Fleet scaling: aggregate learning throughput of one learner and N plant groups, N = 1, 2, 4, 8.
 
-Each measurement is one ``improper-mixer-run queues-equal --plants N`` of this checkout (the
-processes layout: every group's plant, controllers and mixer are processes of their own, plus the
-learner node), score estimator, ``episodes`` episodes per update (16: every one of 8 groups has two
-per update), in two modes:
+Each measurement is one ``improper-mixer-run queues-equal --plants N`` of this checkout, score
+estimator, ``episodes`` episodes per update (16: every one of 8 groups has two per update), in three
+modes:
 
 * ``realtime``: the plants and the mixers step on their own timers at 50 Hz
   (``--set plant.mode=realtime --set plant.rate=50 --set plant.dt=0.02 --set mixer.mode=realtime
   --set mixer.rate=50``: the mixer's rate is on its node clock, the plant's sim time, hence dt = 1/rate),
   as a robot fleet would; the target is N times the throughput of N = 1 (>= 0.9 N);
-* ``lockstep``: as fast as the graph goes (the default mode); the target on this 2-core machine is
-  >= 1.5x at N = 2.
+* ``lockstep``: as fast as the graph goes (the default mode), each group one process
+  (``--layout single``: its plant, controllers and mixer on one executor, beside the learner's
+  process); the target on this 2-core machine is >= 1.5x at N = 2;
+* ``lockstep_processes``: the same with every node a process of its own (``--layout processes``),
+  for reference: one such group already keeps ~1.5 of the 2 cores busy.
 
 Throughput is that of the learning phase only, read from the learner's log (``logs/learner.log``,
 one line per update with its wall-clock stamp and the number of live groups): the window runs from
@@ -65,13 +67,18 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 
 SCENARIO = 'queues-equal'
-MODES = ('realtime', 'lockstep')
+#: realtime: every node its own process (a robot fleet); lockstep: each group one process (the
+#: ``--layout single`` of a fleet: plant, controllers and mixer on one executor), the issue's layout
+#: for the lockstep target; lockstep_processes: lockstep with every node its own process, for reference
+MODES = ('realtime', 'lockstep', 'lockstep_processes')
+LAYOUTS = {'realtime': 'processes', 'lockstep': 'single', 'lockstep_processes': 'processes'}
 PLANTS = (1, 2, 4, 8)
 RATE_HZ = 50.0
 #: updates per run (full, --quick), by mode and N: the first update with every group live opens
 #: the window, so every run has at least two updates inside it
 ITERATIONS = {'realtime': ({1: 4, 2: 6, 4: 10, 8: 16}, {1: 3, 2: 3, 4: 4, 8: 6}),
               'lockstep': ({1: 20, 2: 25, 4: 35, 8: 45}, {1: 6, 2: 8, 4: 10, 8: 12})}
+ITERATIONS['lockstep_processes'] = ITERATIONS['lockstep']
 #: real time: the plant steps at RATE_HZ of wall time, each step advancing its sim clock by 1/RATE_HZ, so
 #: that the mixer's timer (RATE_HZ on its node clock, which is the plant's sim time) ticks once per step
 #: (with the plant's own dt, 0.01 s for the queues, sim time would run at half speed and the mixer tick
@@ -172,7 +179,7 @@ def run_fleet(mode: str, n_groups: int, iterations: int, episodes: int, out: pat
         raise BenchError(f'{exe} is missing: run scripts/setup.sh first')
     cmd = [str(exe), SCENARIO, '--plants', str(n_groups), '--estimator', 'score', '--episodes', str(episodes),
            '--iterations', str(iterations), '--seed', str(seed), '--no-bag', '--no-evaluate', '--quiet',
-           '--out', str(out), '--timeout', str(RUN_TIMEOUT_S)]
+           '--out', str(out), '--timeout', str(RUN_TIMEOUT_S), '--layout', LAYOUTS[mode]]
     if mode == 'realtime':
         for item in REALTIME_SETS:
             cmd += ['--set', item]
@@ -329,15 +336,16 @@ def rclpy_string_rate(payload_bytes: int, messages: int = 2000, batch: int = 50)
 # -- report ---------------------------------------------------------------------------------------
 def table(runs: list, speedups: dict, best: dict) -> str:
     """Every run, one line; ``*`` marks the repeat the speedups are computed from."""
-    lines = [f'{"mode":9} {"N":>2} {"ticks/s":>9} {"upd/min":>8} {"speedup":>8} {"target":>7} {"window":>12} '
+    lines = [f'{"mode":18} {"N":>2} {"ticks/s":>9} {"upd/min":>8} {"speedup":>8} {"target":>7} {"window":>12} '
              f'{"load":>5} {"cores":>5} {"others":>6} {"wall s":>7}  group ticks']
     for r in runs:
         chosen = best.get((r['mode'], r['plants'])) is r
         s = speedups.get(f'{r["mode"]}_speedup_{r["plants"]}') if chosen else None
-        target = 0.9 * r['plants'] if r['mode'] == 'realtime' else (1.5 if r['plants'] == 2 else None)
+        target = (0.9 * r['plants'] if r['mode'] == 'realtime' else
+                  1.5 if r['plants'] == 2 and r['mode'] == 'lockstep' else None)
         cores = '' if r['run_cores'] is None else f'{r["run_cores"]:.2f}'
         others = '' if r['others_cores'] is None else f'{r["others_cores"]:.2f}'
-        lines.append(f'{r["mode"]:9} {r["plants"]:>2} {r["ticks_per_s"]:9.1f} {r["updates_per_min"]:8.1f} '
+        lines.append(f'{r["mode"]:18} {r["plants"]:>2} {r["ticks_per_s"]:9.1f} {r["updates_per_min"]:8.1f} '
                      f'{"" if s is None else f"{s:.2f}x":>8} {"" if target is None else f"{target:.1f}x":>7} '
                      f'{r["window_updates"]:>3} in {r["window_s"]:5.1f}s {r["load_before"]:5.2f} {cores:>5} '
                      f'{others:>6} {r["wall_s"]:7.1f}{"*" if chosen and len(runs) > len(best) else " "} '
@@ -350,7 +358,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--quick', action='store_true', help='N = 1, 2 and few updates (about 2 minutes)')
     ap.add_argument('--plants', help='comma-separated fleet sizes (default 1,2,4,8; --quick 1,2)')
-    ap.add_argument('--modes', default=','.join(MODES), help='comma-separated: realtime, lockstep')
+    ap.add_argument('--modes', default=','.join(MODES), help=f'comma-separated: {", ".join(MODES)}')
     ap.add_argument('--episodes', type=int, help='episodes per update (default 16; --quick 8)')
     ap.add_argument('--lockstep-repeats', type=int, help='lockstep runs per N, round robin; the best counts '
                     '(default 2; --quick 1)')
@@ -386,7 +394,7 @@ def main(argv=None) -> int:
     runs = []
     try:
         for mode in modes:
-            repeats = args.lockstep_repeats if mode == 'lockstep' else 1
+            repeats = args.lockstep_repeats if mode.startswith('lockstep') else 1
             for repeat in range(repeats):   # round robin over N: a burst of load elsewhere hits one N once
                 for n in plants:
                     iterations = ITERATIONS[mode][1 if args.quick else 0].get(n, 6 if args.quick else 10)

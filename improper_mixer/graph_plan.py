@@ -90,6 +90,8 @@ class PlannedNode:
     namespace: str | None = None   # None: the plan's
     group: str | None = None       # a fleet group's name (group_<i>), None outside a fleet
     remaps: tuple = ()             # extra ``-r from:=to`` of this node
+    members: tuple = ()            # a process holding several nodes (a fleet group): their PlannedNodes
+    argv: tuple = ()               # arguments before ``--ros-args``
 
     @property
     def exe(self) -> str | None:
@@ -151,7 +153,7 @@ class GraphPlan:
         lists are left out (a parameters file cannot say their element type).
         """
         doc = {}
-        for n in self.nodes if nodes is None else nodes:
+        for n in [m for n in (self.nodes if nodes is None else nodes) for m in (n.members or (n,))]:
             params = {k: v for k, v in n.params.items() if not (isinstance(v, (list, tuple)) and not v)}
             if params:
                 doc[f'{self.namespace_of(n)}/{n.name}'] = {'ros__parameters': params}
@@ -162,7 +164,9 @@ class GraphPlan:
         args = ['--ros-args', '--params-file', str(self.scenario.path)]
         if overrides_file is not None:
             args += ['--params-file', str(overrides_file)]
-        args += ['-r', f'__ns:={self.namespace_of(node)}', '-r', f'__node:={node_name or node.name}']
+        args += ['-r', f'__ns:={self.namespace_of(node)}']
+        if not node.members:  # a process of several nodes keeps their own names
+            args += ['-r', f'__node:={node_name or node.name}']
         for src, dst in node.remaps:
             args += ['-r', f'{src}:={dst}']
         return args
@@ -238,7 +242,8 @@ def plan_graph(sc, *, namespace: str | None = None, shared: dict | None = None, 
 
 
 def plan_fleet(sc, n_groups: int, *, namespace: str | None = None, shared: dict | None = None,
-               node_params: dict | None = None, sets: dict | None = None, group_results: str | None = None) -> GraphPlan:
+               node_params: dict | None = None, sets: dict | None = None, group_results: str | None = None,
+               one_process: bool = False) -> GraphPlan:
     """One learner node and ``n_groups`` plant groups of scenario ``sc`` (see :mod:`improper_mixer.fleet`).
 
     Group i is :func:`plan_graph`'s graph in ``/<ns>/group_<i>``, its mixer a fleet group
@@ -247,7 +252,8 @@ def plan_fleet(sc, n_groups: int, *, namespace: str | None = None, shared: dict 
     N plants on one ``/clock`` would make every group's time jump). The learner ``/<ns>/learner``
     takes the mixer section's learner keys (:data:`LEARNER_KEYS`) plus ``node_params['mixer']``'s
     (iterations, result and checkpoint paths). ``group_results``: a format with ``{group}`` for
-    each group mixer's result file.
+    each group mixer's result file. ``one_process``: each group is one process (the ``fleet_group``
+    executable, :mod:`improper_mixer.group_process`) holding its plant, controllers and mixer.
     """
     if int(n_groups) != n_groups or n_groups < 1:
         raise ValueError(f'the number of plant groups must be a positive integer, got {n_groups}')
@@ -279,7 +285,12 @@ def plan_fleet(sc, n_groups: int, *, namespace: str | None = None, shared: dict 
         if group_results:
             mixer['result_path'] = group_results.format(group=group)
         g = plan_graph(sc, namespace=gns, shared=shared, node_params={**node_params, 'mixer': mixer}, sets=sets)
+        remaps = (('/clock', f'{gns}/clock'),)
         for node in g.nodes:
-            node.namespace, node.group, node.remaps = gns, group, (('/clock', f'{gns}/clock'),)
-            nodes.append(node)
+            node.namespace, node.group, node.remaps = gns, group, remaps
+        if one_process:
+            nodes.append(PlannedNode('group', 'fleet_group', 'group', {}, namespace=gns, group=group, remaps=remaps,
+                                     members=tuple(g.nodes), argv=(str(sc.path),)))
+        else:
+            nodes.extend(g.nodes)
     return GraphPlan(sc, namespace, nodes)

@@ -45,7 +45,9 @@ minimum over updates of the smallest probability on the support of the best mixt
 experiment's known support; otherwise the controllers the final mixture gives > 0.05).
 
 ``--layout single`` builds every node in this process on one executor (no recorder process: the
-recorder node runs in-process too when it is importable), which is what bench/ros_loop.py measures.
+recorder node runs in-process too when it is importable), which is what bench/ros_loop.py measures;
+with ``--plants N`` it makes each group one process (``fleet_group``: its plant, controllers and
+mixer on one executor) beside the learner's.
 """
 from __future__ import annotations
 
@@ -152,7 +154,8 @@ def build_plan(sc: scenarios.Scenario, args, result_path: str, bag_dir: str | No
     if args.plants:
         groups = str(pathlib.Path(result_path).parent / 'groups' / '{group}.json')
         plan = plan_fleet(sc, args.plants, namespace=namespace_of(sc.name), shared=shared,
-                          node_params={'mixer': mixer}, sets=sets, group_results=groups)
+                          node_params={'mixer': mixer}, sets=sets, group_results=groups,
+                          one_process=args.layout == 'single')
     else:
         plan = plan_graph(sc, namespace=namespace_of(sc.name), shared=shared, node_params={'mixer': mixer},
                           sets=sets)
@@ -160,7 +163,7 @@ def build_plan(sc: scenarios.Scenario, args, result_path: str, bag_dir: str | No
         rows = topic_table(sc, plan.namespace, args.plants)
         sections = {'plant': sc.plant, 'mixer': sc.mixer, **dict(sc.controllers)}
         first = 'group_0/' if args.plants else ''
-        effective = {n.key: {**sections.get(n.name, {}), **n.params} for n in plan}
+        effective = {n.key: {**sections.get(n.name, {}), **n.params} for g in plan for n in (g.members or (g,))}
         run_params = {'scenario': sc.name, 'scenario_file': str(sc.path), 'plant': effective[first + 'plant'],
                       'mixer': effective[first + 'mixer'],
                       'controllers': {n: effective[first + n] for n in sc.controller_names},
@@ -600,7 +603,7 @@ class ProcessGraph:
         exe = self.exe_dir / spec.exe
         if not exe.exists():
             raise FileNotFoundError(f'{exe} is missing: run scripts/setup.sh (colcon build) first')
-        cmd = [str(exe), *self.plan.ros_args(spec, self.overrides_file)]
+        cmd = [str(exe), *spec.argv, *self.plan.ros_args(spec, self.overrides_file)]
         path = self.logs / f'{spec.key}.log'   # a fleet group's nodes: logs/group_<i>/<node>.log
         path.parent.mkdir(parents=True, exist_ok=True)
         log = open(path, 'w')
@@ -634,6 +637,7 @@ class ProcessGraph:
     def wait_graph(self, specs) -> bool:
         """Until every node of ``specs`` is on the graph and each plant's state has its readers
         (the controllers of its graph, and the recorder)."""
+        specs = [m for s in specs for m in (s.members or (s,))]  # a group process: its nodes
         names = [s.key for s in specs]
         recorders = sum(1 for s in specs if s.role == 'recorder')
         readers = {}  # state topic -> readers it needs
@@ -751,7 +755,8 @@ class ProcessGraph:
             for mixer in mixers:
                 self.start(mixer)
             self.say(f'graph is up after {time.monotonic() - self.t0:.1f} s; started '
-                     + (f'{len(mixers)} group mixers' if fleet else 'the mixer')
+                     + (f'{len(mixers)} group mixers' if fleet and mixers else
+                        'learning (each group is one process)' if fleet else 'the mixer')
                      + f' ({self.plan.node(main).params.get("iterations")} updates)')
             pos = 0
             # A controller that dies does not stop the run: the mixer masks it and learns with the
@@ -791,7 +796,7 @@ class ProcessGraph:
                 # next; then the rest one at a time (controllers, plant, recorder last: it records
                 # until the end); see :data:`SEQUENTIAL_STOP` for why not all at once
                 self.stop([main])
-                group_mixers = [s.key for s in self.plan if s.role == 'mixer' and s.key != main]
+                group_mixers = [s.key for s in self.plan if s.role in ('mixer', 'group') and s.key != main]
                 finishing = [n for n in group_mixers if self.procs[n].poll() is None]
                 if finishing and self.procs[main].returncode == 0:
                     # a learner that finished has told its groups: they are on their way out
@@ -836,6 +841,20 @@ class ProcessGraph:
 
 
 # -- the single-process layout -------------------------------------------------------------------
+def build_node(sc, spec: PlannedNode, **kwargs):
+    """The node object of ``spec`` (its role's class, as its executable builds it) for a graph in
+    one process; ``kwargs`` go to the node (namespace, parameter_overrides...)."""
+    if spec.role == 'plant':  # the registry names the node class the executable runs
+        return plants.import_object(sc.plant_spec.node_class)('plant', default_plant=spec.kind, **kwargs)
+    if spec.role == 'controller':
+        return plants.import_object(sc.controller_kind(spec.name).node_class)(spec.name, kind=spec.kind, **kwargs)
+    if spec.role == 'recorder':
+        from .bag import recorder as recorder_mod
+        return getattr(recorder_mod, 'Recorder')(**kwargs)
+    from .mixer_node import MixerNode
+    return MixerNode(**kwargs)
+
+
 def run_single(sc, plan, namespace, out: pathlib.Path, env, timeout: float, quiet=False):
     """Every node in this process on one executor; returns (exit code, mixer result or None, failures)."""
     import rclpy
@@ -856,24 +875,14 @@ def run_single(sc, plan, namespace, out: pathlib.Path, env, timeout: float, quie
     rc = 0
     try:
         for spec in plan:
-            kw = dict(namespace=namespace, parameter_overrides=overrides(spec))
-            if spec.role == 'plant':  # the registry names the node class the executable runs
-                cls = plants.import_object(sc.plant_spec.node_class)
-                nodes.append(cls('plant', default_plant=spec.kind, **kw))
-            elif spec.role == 'controller':
-                cls = plants.import_object(sc.controller_kind(spec.name).node_class)
-                nodes.append(cls(spec.name, kind=spec.kind, **kw))
-            elif spec.role == 'recorder':
-                try:
-                    from .bag import recorder as recorder_mod
-                    cls = getattr(recorder_mod, 'Recorder')
-                except (ImportError, AttributeError) as exc:
-                    print(f'[improper-mixer-run] no in-process recorder ({exc}); not recording', flush=True)
-                    continue
-                nodes.append(cls(**kw))
-            else:
-                mixer = MixerNode(**kw)
-                nodes.append(mixer)
+            try:
+                node = build_node(sc, spec, namespace=namespace, parameter_overrides=overrides(spec))
+            except (ImportError, AttributeError) as exc:  # the recorder only
+                print(f'[improper-mixer-run] no in-process recorder ({exc}); not recording', flush=True)
+                continue
+            nodes.append(node)
+            if isinstance(node, MixerNode):
+                mixer = node
         if not quiet:
             print(f'[improper-mixer-run] single process: {", ".join(n.get_name() for n in nodes)} in {namespace}',
                   flush=True)
@@ -1031,8 +1040,6 @@ def prepare(args):
         check_new_dir(pathlib.Path(bag_dir), '--bag')
         if pathlib.Path(bag_dir) == out or out.is_relative_to(pathlib.Path(bag_dir)):
             raise UsageError(f'--bag {bag_dir} must not hold --out {out}')
-    if args.plants and args.layout != 'processes':
-        raise UsageError('--plants runs each group as its own processes: it needs --layout processes')
     plan = build_plan(sc, args, str(out / 'mixer_result.json'), bag_dir)
     mixer = plan.node(plan.main)  # the node that learns: the mixer, or a fleet's learner
     checkpoint = {**sc.mixer, **mixer.params}.get('checkpoint_path') or ''
@@ -1066,7 +1073,7 @@ def main(argv=None) -> int:
         print(f'improper-mixer-run: dry run of {sc.name}: every check passed; nothing started', flush=True)
         return 0
     mixer_result_path = out / 'mixer_result.json'
-    if bag_dir and args.layout == 'processes':
+    if bag_dir and (args.layout == 'processes' or args.plants):
         import importlib.util
         if importlib.util.find_spec('improper_mixer.bag.recorder') is None:
             print('[improper-mixer-run] warning: the recorder (improper_mixer.bag.recorder) is not installed; '
@@ -1106,14 +1113,14 @@ def _run(args, sc, plan, out, bag_dir, checkpoint, env) -> int:
     namespace = namespace_of(sc.name)
     settings = {'layout': args.layout, 'namespace': namespace, 'bag': bag_dir,
                 'domain_id': env.get('ROS_DOMAIN_ID'), 'domain_shared': args.domain_id is not None,
-                'nodes': {s.key: s.params for s in plan}, 'scenario_file': str(sc.path),
+                'nodes': {n.key: n.params for s in plan for n in (s.members or (s,))}, 'scenario_file': str(sc.path),
                 'plants': args.plants or 1,
                 'checkpoint': str(checkpoint)}
     t0 = time.monotonic()
     config_errors = []
     # a checkpoint of an earlier run (a user's checkpoint_path) is not this run's learning
     checkpoint_before = checkpoint.stat().st_mtime_ns if checkpoint.exists() else None
-    if args.layout == 'single':
+    if args.layout == 'single' and not args.plants:
         rc, mixer_result, failures = run_single(sc, plan, namespace, out, env, args.timeout, args.quiet)
         logs = None
     else:
@@ -1157,7 +1164,7 @@ def _run(args, sc, plan, out, bag_dir, checkpoint, env) -> int:
             # computed offline with the run's episode length and discount
             try:
                 from .experiments import SPECS, evaluate_mixture
-                mixer_params = {**sc.mixer, **next(p.params for p in plan if p.role == 'mixer')}
+                mixer_params = {**sc.mixer, **plan.node(plan.main).params}
                 result['figures'] = evaluate_mixture(
                     sc.name if sc.name in SPECS else str(sc.path), result['final_probabilities'],
                     int(result['seed'] or 0),
