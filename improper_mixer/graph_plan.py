@@ -198,7 +198,8 @@ def plan_graph(sc, *, namespace: str | None = None, shared: dict | None = None, 
     node_params : dict, optional
         ``{node: {param: value}}`` overrides, taken as given.
     sets : dict, optional
-        ``{node: {param: value}}`` from :func:`parse_set` (``all`` for every node), coerced to the
+        ``{node: {param: value}}`` from :func:`parse_set` (``all`` for every node that takes the
+        parameter), coerced to the
         type of the scenario's (or the mixer's default) value; applied last.
 
     The executables come from the plant registry (:mod:`improper_mixer.plants`): the plant's
@@ -215,7 +216,12 @@ def plan_graph(sc, *, namespace: str | None = None, shared: dict | None = None, 
         if role != 'plant':
             p['use_sim_time'] = True
         p.update(node_params.get(name, {}))
-        for src in (sets.get('all', {}), sets.get(name, {})):
+        every = sets.get('all', {})
+        if every:  # --set all.KEY: every node that takes KEY (a controller has no mode, a plant no estimator)
+            from .scenarios import known_parameters
+            known = known_parameters(sc, name)
+            every = {k: v for k, v in every.items() if k in known or k.startswith('qos_overrides.')}
+        for src in (every, sets.get(name, {})):
             for k, v in src.items():
                 like = section.get(k, MIXER_DEFAULTS.get(k) if role == 'mixer' else None)
                 p[k] = coerce_like(v, like)

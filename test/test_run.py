@@ -181,3 +181,13 @@ def test_failing_node_is_reported_with_its_log(ros_domain, install_exe, tmp_path
     assert proc.stderr.count('parameter plant must be one of') == 1  # once, not the log tail too
     assert str(tmp_path / 'logs' / 'plant.log') in proc.stderr
     assert result is None  # the mixer never ran
+
+
+def test_set_all_reaches_every_node_that_takes_the_parameter_and_no_other():
+    from improper_mixer import run
+    sc = scenarios.load_scenario('queues-equal')
+    args = run._parser().parse_args(['queues-equal', '--set', 'all.mode=realtime', '--set', 'all.rate=50'])
+    by = {s.name: s for s in run.build_plan(sc, args, '/tmp/x.json', None)}
+    assert by['plant'].params['mode'] == by['mixer'].params['mode'] == 'realtime'
+    assert by['mixer'].params['rate'] == 50.0 and isinstance(by['mixer'].params['rate'], float)
+    assert 'mode' not in by['always_q1'].params and 'rate' not in by['always_q2'].params   # a controller has none
