@@ -160,8 +160,8 @@ def test_overrides_file_beats_the_scenario_sections():
 
 def test_launch_files_compile():
     files = sorted((ROOT / 'launch').glob('*.launch.py'))
-    assert {f.name for f in files} == {f'{s}.launch.py' for s in scenarios.SCENARIOS}
-    for f in files + [ROOT / 'launch' / '_scenario_launch.py']:
+    assert {f.name for f in files} == {f'{s}.launch.py' for s in scenarios.SCENARIOS} | {'fleet.launch.py'}
+    for f in files + [ROOT / 'launch' / '_scenario_launch.py', ROOT / 'launch' / '_fleet_launch.py']:
         compile(f.read_text(), str(f), 'exec')  # a syntax check that writes no .pyc
     sys.path.insert(0, str(ROOT / 'launch'))
     try:
