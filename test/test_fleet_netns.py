@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import time
 
-
 from improper_mixer import scenarios
 from improper_mixer.graph_plan import plan_fleet
 from netns_hosts import netns_hosts  # noqa: F401 - the fixture
