@@ -29,9 +29,22 @@ def test_outside_reset_and_reset_storm_do_not_end_the_run(ros_domain, tmp_path):
                                  plant_timeout=10.0, result_path=str(tmp_path / 'mixer_result.json'))
         probe.wait_for(lambda: len(probe.selected) > 40, 60, 'the mixer to start learning', g)
         assert rogue.wait_for_service(20)
-        rogue.call_async(Trigger.Request())   # once, like `ros2 service call`
-        probe.wait_for(lambda: int((probe.diag('mixer: learner') or (0, '', {}))[2].get('outside_moves', 0)) >= 1,
-                       30, 'the mixer to notice the outside reset', g)
+
+        def moves():
+            return int((probe.diag('mixer: learner') or (0, '', {}))[2].get('outside_moves', 0))
+        # one call at a time, like `ros2 service call`. A reset that lands between two episodes (after
+        # the last step, before the mixer's own reset) is overwritten by the mixer's reset and
+        # harmless, so nothing is noticed; the next call, 4 s later (no storm: fewer than 3 in 10 s),
+        # lands inside an episode (episodes are ~30 ms apart, the gap between them a few ms)
+        for _ in range(5):
+            rogue.call_async(Trigger.Request())
+            deadline = time.monotonic() + 4.0
+            while moves() < 1 and time.monotonic() < deadline:
+                assert mixer.alive(), g.logs()
+                time.sleep(0.05)
+            if moves() >= 1:
+                break
+        probe.wait_for(lambda: moves() >= 1, 5, 'the mixer to notice the outside reset', g)
         assert mixer.alive()
         # a storm: a reset every 50 ms until the mixer pauses
         deadline = time.monotonic() + 60
