@@ -16,10 +16,11 @@ import math
 from dataclasses import dataclass, field
 
 from .estimators import ROLLOUT_ESTIMATORS
+from .fleet import GROUP_TIMEOUT_S, LEARNER_TIMEOUT_S
 from .learners import LearnerSettings
 
 __all__ = ['ParameterSpec', 'MIXER_PARAMETERS', 'MIXER_DEFAULTS', 'DYNAMIC_PARAMETERS', 'ON_FINISH', 'REWARD_TYPES', 'MODES', 'INPUT_DEFAULTS', 'InputConfig',
-           'MixerConfig', 'learner_settings', 'LEARNER_KEYS']
+           'MixerConfig', 'learner_settings', 'LEARNER_KEYS', 'FLEET_LEARNER_PARAMETERS', 'fleet_learner_settings']
 
 MODES = ('lockstep', 'realtime')
 REWARD_TYPES = ('sensor_msgs/msg/JointState', 'std_msgs/msg/Float64', 'std_msgs/msg/Float32')
@@ -65,8 +66,8 @@ MIXER_PARAMETERS = (
        "when the plant offers it (its noise then follows the episode, not its reset count); '' = never"),
     _p('fleet_learner', '', "fleet group: the learner node's name (e.g. /queues_equal/learner) whose plans this "
        "mixer plays and to which it sends its episodes; '' = the mixer's own learner"),
-    _p('learner_timeout', 5.0, 'fleet group: s without a word from the learner after which the group mixes with the '
-       'last theta (orphaned) and tells nothing (> 0)', range=_POSITIVE),
+    _p('learner_timeout', LEARNER_TIMEOUT_S, 'fleet group: s without a word from the learner after which the group '
+       'mixes with the last theta (orphaned) and tells nothing (> 0)', range=_POSITIVE),
     _p('mode', 'lockstep', f'one of {", ".join(MODES)}'),
     _p('rate', 50.0, 'realtime mode: mixer ticks per second (> 0)', range=_POSITIVE),
     _p('estimator', _LEARNER.estimator, f'gradient estimator: one of {", ".join(ROLLOUT_ESTIMATORS)}'),
@@ -257,6 +258,25 @@ LEARNER_KEYS = ('controllers', 'estimator', 'learning_rate', 'runs', 'rollouts',
                 'step_size', 'natural_episodes', 'window', 'max_kl', 'momentum', 'reuse', 'exploration',
                 'surface_radius', 'surface_confidence', 'surface_memory', 'gamma', 'episode_length', 'dwell_ticks',
                 'seed', 'iterations', 'theta0', 'theta', 'result_path', 'checkpoint_path', 'resume')
+
+
+#: The fleet learner node's own parameters (beside :data:`LEARNER_KEYS`), checked by
+#: :func:`fleet_learner_settings`.
+FLEET_LEARNER_PARAMETERS = (
+    _p('group_timeout', GROUP_TIMEOUT_S, "s without a group's status after which its plan goes to another group (> 0)",
+       range=_POSITIVE),
+    _p('wait_for_groups', 0, 'hand out the first plan once this many groups ask for work (0: at once)',
+       range=(0, 1 << 31)),
+    _p('wait_for_observers', 0, 'hand out plans only once this many subscribers besides a group hear ~/plans '
+       '(a recorder)', range=(0, 1 << 31)),
+)
+
+
+def fleet_learner_settings(params: dict) -> tuple:
+    """(group_timeout, wait_for_groups, wait_for_observers) of the learner node's parameters, checked."""
+    p = {**{spec.name: spec.default for spec in FLEET_LEARNER_PARAMETERS}, **params}
+    return (_number(p, 'group_timeout', positive=True), _integer(p, 'wait_for_groups', zero_ok=True),
+            _integer(p, 'wait_for_observers', zero_ok=True))
 
 
 def learner_settings(params: dict, n_controllers: int | None = None) -> LearnerSettings:

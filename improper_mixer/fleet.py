@@ -45,6 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .learners import RolloutPlan, UpdateRecord
+from .policy import softmax
 
 __all__ = ['FleetPlan', 'EpisodeResult', 'FleetLearner', 'FleetClient', 'episode_of', 'plan_message',
            'read_plan', 'result_message', 'read_result', 'theta_message', 'read_theta', 'status_message',
@@ -68,7 +69,7 @@ def episode_of(learner, plan) -> int:
     own = getattr(learner, 'plan_episode', None)
     if own is not None:
         return own(plan)
-    return int(sum(r.episodes for r in learner.history)) + int(plan.index)
+    return int(learner.episodes_done) + int(plan.index)
 
 
 @dataclass(frozen=True)
@@ -263,7 +264,7 @@ class FleetLearner:
 
     def _ensure_batch(self) -> None:
         if self.batch is None and not self.finished:
-            self.first_episode = int(sum(r.episodes for r in self.learner.history))
+            self.first_episode = int(self.learner.episodes_done)
             self.batch = self.learner.ask_batch()
             self.pending = list(range(len(self.batch)))
             self.assigned, self.results, self.attempts, self.holding = {}, {}, {}, {}
@@ -432,9 +433,8 @@ class FleetClient:
         self.send_result = send_result
         self.clock = clock
         self.learner_timeout_ns = int(learner_timeout * _NS)
-        theta = np.zeros(self.m) if theta0 is None else np.asarray(theta0, dtype=np.float64)
-        self.theta = theta
-        self.probabilities = np.exp(theta - theta.max()) / np.exp(theta - theta.max()).sum()
+        self.theta = np.zeros(self.m) if theta0 is None else np.asarray(theta0, dtype=np.float64)
+        self.probabilities = softmax(self.theta)
         self.iteration = 0
         self.history: list = []
         self._initial = None

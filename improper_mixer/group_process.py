@@ -52,10 +52,7 @@ def main(args=None):
     try:
         spin(nodes, mixer.executor_kind, until=mixer.done)
     finally:
-        if not mixer.mixer.done:
-            mixer.write_result()
-            if mixer.fleet is not None and mixer.mixer.phase.value != 'waiting':
-                mixer.fleet.leave()
+        mixer.end_run()
         mixer.get_logger().info(f'group process stopped after {time.monotonic() - t0:.1f} s, '
                                 f'{mixer.mixer.ticks} ticks')
         for n in reversed(nodes):

@@ -4,8 +4,10 @@
 
 The node is a thin adapter of :class:`improper_mixer.fleet.FleetLearner` (see that module for the
 protocol and why the theta sequence does not depend on the number of groups). Its parameters are
-the learner's rows of :data:`improper_mixer.config.MIXER_PARAMETERS` (:data:`LEARNER_NODE_KEYS`,
-with the same names, defaults and checks as the mixer's) plus ``group_timeout``, ``wait_for_groups`` and ``wait_for_observers``.
+the learner's rows of :data:`improper_mixer.config.MIXER_PARAMETERS` (:data:`~improper_mixer.config.LEARNER_KEYS`,
+with the same names, defaults and checks as the mixer's) plus
+:data:`~improper_mixer.config.FLEET_LEARNER_PARAMETERS` (``group_timeout``, ``wait_for_groups``,
+``wait_for_observers``).
 
 Topics (std_msgs/String JSON unless said otherwise; names under the node, ``/<ns>/learner/...``):
 
@@ -29,25 +31,23 @@ import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import InvalidParameterTypeException, ParameterException, ParameterUninitializedException
+from rclpy.exceptions import ParameterException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+from std_msgs.msg import Float64MultiArray, String
 
-from .config import LEARNER_KEYS, MIXER_PARAMETERS, MixerConfig
+from .config import FLEET_LEARNER_PARAMETERS, LEARNER_KEYS, MIXER_PARAMETERS, MixerConfig, fleet_learner_settings
 from .files import atomic_write_json
-from .fleet import (GROUP_TIMEOUT_S, THETA_PERIOD_S, FleetLearner, plan_message, read_result, read_status,
-                    theta_message)
-from .ros_util import LATCHED_QOS, STREAM_QOS, check_known_parameters, check_params_files, fail, spin, with_cli_overrides
+from .fleet import THETA_PERIOD_S, FleetLearner, plan_message, read_result, read_status, theta_message
+from .mixer import learner_checkpoint, learner_report, restore_learner
+from .mixer_parameters import declare_specs
+from .ros_util import (LATCHED_QOS, STREAM_QOS, ThrottledLog, check_known_parameters, check_params_files, fail,
+                       probabilities_message, progress_message, spin, with_cli_overrides)
 
-__all__ = ['LearnerNode', 'LEARNER_NODE_KEYS', 'main']
+__all__ = ['LearnerNode', 'main']
 
-#: The mixer parameters that mean the same for the learner node (everything else is per group).
-LEARNER_NODE_KEYS = LEARNER_KEYS
 #: After finishing, exit once every group has left (they stop when they hear it has finished, and
 #: say so) or none has said anything for QUIET_S (a busy group sends its status every second), or
 #: after LINGER_S.
@@ -70,42 +70,9 @@ class LearnerNode(Node):
             raise
 
     def _configure(self, argv):
-        values = {}
-        for spec in MIXER_PARAMETERS:
-            if spec.name not in LEARNER_NODE_KEYS:
-                continue
-            descriptor = ParameterDescriptor(description=spec.description, read_only=True)
-            if spec.name in ('controllers', 'theta'):
-                kind = Parameter.Type.STRING_ARRAY if spec.name == 'controllers' else Parameter.Type.DOUBLE_ARRAY
-                try:
-                    self.declare_parameter(spec.name, kind, descriptor)
-                    values[spec.name] = list(self.get_parameter(spec.name).value or [])
-                except ParameterUninitializedException:
-                    values[spec.name] = [] if spec.name == 'controllers' else None
-                except InvalidParameterTypeException as exc:
-                    raise ValueError(f'parameter {spec.name!r}: {exc}') from None
-                continue
-            try:
-                values[spec.name] = self.declare_parameter(spec.name, spec.default, descriptor).value
-            except InvalidParameterTypeException as exc:
-                raise ValueError(f'parameter {spec.name!r} must be of the type of {spec.default!r}: {exc}') from None
-        self.group_timeout = float(self.declare_parameter(
-            'group_timeout', GROUP_TIMEOUT_S, ParameterDescriptor(
-                description="s without a group's status after which its plan goes to another group (> 0)",
-                read_only=True)).value)
-        if not self.group_timeout > 0:
-            raise ValueError(f"parameter 'group_timeout' must be > 0, got {self.group_timeout}")
-        wait_for_groups = self.declare_parameter('wait_for_groups', 0, ParameterDescriptor(
-            description='hand out the first plan once this many groups ask for work (0: at once)',
-            read_only=True)).value
-        if not isinstance(wait_for_groups, int) or wait_for_groups < 0:
-            raise ValueError(f"parameter 'wait_for_groups' must be an integer >= 0, got {wait_for_groups!r}")
-        self.wait_for_observers = self.declare_parameter('wait_for_observers', 0, ParameterDescriptor(
-            description='hand out plans only once this many subscribers besides a group hear ~/plans (a recorder)',
-            read_only=True)).value
-        if not isinstance(self.wait_for_observers, int) or self.wait_for_observers < 0:
-            raise ValueError("parameter 'wait_for_observers' must be an integer >= 0, "
-                             f'got {self.wait_for_observers!r}')
+        own = [spec for spec in MIXER_PARAMETERS if spec.name in LEARNER_KEYS] + list(FLEET_LEARNER_PARAMETERS)
+        values = declare_specs(self, own, read_only=True)
+        self.group_timeout, wait_for_groups, self.wait_for_observers = fleet_learner_settings(values)
         check_known_parameters(self, argv, allow_shared=True)
         self.cfg = cfg = MixerConfig.from_params(values)
         self.names = list(cfg.controllers)
@@ -114,12 +81,8 @@ class LearnerNode(Node):
         if cfg.resume and os.path.exists(cfg.checkpoint_path):
             try:
                 with open(cfg.checkpoint_path) as f:
-                    state = json.load(f)
-                if list(state['controllers']) != self.names:
-                    raise ValueError(f"its controllers {state['controllers']} differ from {self.names}")
-                learner.load_state_dict(state['learner'])
-                self.episodes, self.ticks = int(state['episodes']), int(state['ticks'])
-            except (OSError, ValueError, KeyError, TypeError) as exc:
+                    self.episodes, self.ticks = restore_learner(learner, json.load(f), self.names)
+            except (OSError, ValueError) as exc:
                 raise ValueError(f'cannot resume from checkpoint {cfg.checkpoint_path}: {exc}') from None
             self.get_logger().info(f'resumed from {cfg.checkpoint_path} at update {learner.iteration}')
         session = int.from_bytes(os.urandom(6), 'big')
@@ -129,7 +92,7 @@ class LearnerNode(Node):
         self.exit_code = 0
         self.done = Future()
         self._finished_at = None
-        self._throttled = {}
+        self._log = ThrottledLog(self.get_logger())
         self._groups_seen = set()
         self._last_group_message = time.monotonic()
 
@@ -204,18 +167,15 @@ class LearnerNode(Node):
     def _updated(self, record):
         cfg = self.cfg
         if cfg.checkpoint_path:  # first: a logged update is a saved one
-            atomic_write_json(cfg.checkpoint_path, {'learner': self.fleet.learner.state_dict(), 'episodes': self.episodes,
-                                                    'ticks': self.ticks, 'controllers': self.names})
+            atomic_write_json(cfg.checkpoint_path,
+                              learner_checkpoint(self.fleet.learner, self.names, self.episodes, self.ticks))
         probs = self.fleet.learner.probabilities
         self._log('info', f'update {record.iteration}: probabilities {[round(float(p), 3) for p in probs]} '
                           f'mean return {record.mean_return:.3f} ({len(self.fleet.live_groups())} groups)')
         self._publish_theta()
         self._publish_probabilities()
-        msg = JointState(name=['iteration', 'episode', 'mean_return', 'ticks'],
-                         position=[float(record.iteration), float(self.episodes), float(record.mean_return),
-                                   float(self.ticks)])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self.pub_progress.publish(msg)
+        self.pub_progress.publish(progress_message(self.get_clock().now().to_msg(), record.iteration, self.episodes,
+                                                   record.mean_return, self.ticks))
         if self.fleet.finished:
             self._finish()
 
@@ -229,9 +189,7 @@ class LearnerNode(Node):
                                                          self.fleet.finished)))
 
     def _publish_probabilities(self):
-        msg = Float64MultiArray(data=[float(x) for x in self.fleet.learner.probabilities])
-        msg.layout.dim = [MultiArrayDimension(label=','.join(self.names), size=len(self.names), stride=len(self.names))]
-        self.pub_probs.publish(msg)
+        self.pub_probs.publish(probabilities_message(self.names, self.fleet.learner.probabilities))
 
     def _on_timer(self):
         now = time.monotonic_ns()
@@ -277,14 +235,9 @@ class LearnerNode(Node):
         self.pub_diag.publish(arr)
 
     def result(self) -> dict:
-        lr = self.fleet.learner
         return {
-            'controllers': self.names,
-            'theta_history': [list(map(float, t)) for t in lr.theta_history()],
-            'probability_history': [list(map(float, p)) for p in lr.probability_history()],
-            'final_probabilities': [float(p) for p in lr.probabilities],
-            'mean_returns': [float(r.mean_return) for r in lr.history],
-            'iterations': lr.iteration, 'episodes': self.episodes, 'ticks': self.ticks,
+            'controllers': self.names, **learner_report(self.fleet.learner),
+            'episodes': self.episodes, 'ticks': self.ticks,
             'seed': self.cfg.learner.seed, 'estimator': self.cfg.learner.estimator,
             'fleet': {**self.fleet.counts(), 'groups_seen': sorted(self._groups_seen)},
             'exit_code': self.exit_code,
@@ -293,21 +246,6 @@ class LearnerNode(Node):
     def _write_result(self):
         if self.cfg.result_path:
             atomic_write_json(self.cfg.result_path, self.result())
-
-    def _log(self, level, text, throttle_s=0.0, key=None):
-        if throttle_s:
-            key = key or text
-            now = time.monotonic()
-            if now - self._throttled.get(key, -1e18) < throttle_s:
-                return
-            self._throttled[key] = now
-        logger = self.get_logger()
-        if level == 'info':
-            logger.info(text)
-        elif level == 'warn':
-            logger.warning(text)
-        else:
-            logger.error(text)
 
 
 def main(args=None):

@@ -126,6 +126,7 @@ class _PlannedLearner:
         self.iteration = 0
         self.next_key = 0
         self.history: list[UpdateRecord] = []
+        self.episodes_done = 0   # episodes of every completed update (the sum over history, kept)
         self._plan: PlanBatch | None = None
         self._plan_start = None  # (rng state, next_key) before the current plan was drawn
         self._asked = 0
@@ -240,6 +241,7 @@ class _PlannedLearner:
         record = UpdateRecord(self.iteration + 1, np.array(theta), np.array(new_theta_probs),
                               np.asarray(gradient, dtype=np.float64), float(mean_return), int(episodes))
         self.history.append(record)
+        self.episodes_done += record.episodes
         self.iteration += 1
         self._plan = None
         self._asked = 0
@@ -290,6 +292,7 @@ class _PlannedLearner:
                                      np.asarray(r['probabilities'], dtype=np.float64),
                                      np.asarray(r['gradient'], dtype=np.float64), float(r['mean_return']),
                                      int(r['episodes'])) for r in state.get('history', [])]
+        self.episodes_done = sum(r.episodes for r in self.history)
         self._plan = None
         self._asked = 0
         self._told = 0

@@ -75,7 +75,8 @@ from .rollout import accumulate_return
 from .streams import SELECTION, EpisodeStream
 
 __all__ = ['Phase', 'TRANSITIONS', 'DEPLOY_KEYS', 'JUMP_S', 'STORM_MOVES', 'PAUSE_S', 'InputState', 'Effects', 'Mixer', 'EpisodePlayer', 'RESEND_S',
-           'WATCHDOG_S', 'OK', 'WARN', 'ERROR', 'command_values', 'command_is_valid', 'numbers_are_valid']
+           'WATCHDOG_S', 'OK', 'WARN', 'ERROR', 'command_values', 'command_is_valid', 'numbers_are_valid',
+           'learner_report', 'learner_checkpoint', 'restore_learner']
 
 # Lockstep: a forwarded command whose reward has not come after this long is published again
 # (idempotent: the plant steps only on a command for its current state and ignores a repeat).
@@ -827,14 +828,9 @@ class Mixer:
     # -- reports ---------------------------------------------------------------------------------
     def result(self) -> dict:
         """What was learned and what happened (JSON-serialisable; the run's result file)."""
-        history = self.learner.history
         return {
             'controllers': self.names,
-            'theta_history': [list(map(float, t)) for t in self.learner.theta_history()],
-            'probability_history': [list(map(float, p)) for p in self.learner.probability_history()],
-            'final_probabilities': self.learner.probabilities.tolist(),
-            'mean_returns': [float(r.mean_return) for r in history],
-            'iterations': self.learner.iteration,
+            **learner_report(self.learner),
             'ticks': self.ticks,
             'episodes': self.episodes,
             'seed': self.cfg.learner.seed,
@@ -851,18 +847,11 @@ class Mixer:
 
     def checkpoint(self) -> dict:
         """The learner (with its history) and the run's counters, after the last update."""
-        return {'learner': self.learner.state_dict(), 'episodes': self.episodes, 'ticks': self.ticks,
-                'controllers': self.names}
+        return learner_checkpoint(self.learner, self.names, self.episodes, self.ticks)
 
     def restore(self, checkpoint: dict) -> None:
         """Continue from :meth:`checkpoint`'s output; ``ValueError`` if it does not fit."""
-        try:
-            if list(checkpoint['controllers']) != self.names:
-                raise ValueError(f"checkpoint controllers {checkpoint['controllers']} differ from {self.names}")
-            self.learner.load_state_dict(checkpoint['learner'])
-            self.episodes, self.ticks = int(checkpoint['episodes']), int(checkpoint['ticks'])
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f'not a mixer checkpoint ({type(exc).__name__}: {exc})') from None
+        self.episodes, self.ticks = restore_learner(self.learner, checkpoint, self.names)
 
     def diagnostics(self) -> list:
         """Rows (name, level, message, hardware_id or None, [(key, value)]) for /diagnostics."""
@@ -899,6 +888,34 @@ class Mixer:
             + ([('fleet_learner', str(cfg.fleet_learner)), ('results_sent', str(self.learner.results_sent))]
                if self.remote else [])))
         return rows
+
+
+def learner_report(learner) -> dict:
+    """The learned part of a result file: theta and mixture histories, final mixture, updates."""
+    return {
+        'theta_history': [list(map(float, t)) for t in learner.theta_history()],
+        'probability_history': [list(map(float, p)) for p in learner.probability_history()],
+        'final_probabilities': [float(p) for p in learner.probabilities],
+        'mean_returns': [float(r.mean_return) for r in learner.history],
+        'iterations': learner.iteration,
+    }
+
+
+def learner_checkpoint(learner, names, episodes: int, ticks: int) -> dict:
+    """A checkpoint (the mixer's and the fleet learner's format): the learner's state and the run's counters."""
+    return {'learner': learner.state_dict(), 'episodes': int(episodes), 'ticks': int(ticks), 'controllers': list(names)}
+
+
+def restore_learner(learner, checkpoint: dict, names) -> tuple:
+    """Load :func:`learner_checkpoint`'s output into ``learner``; returns (episodes, ticks).
+    ``ValueError`` if it is not a checkpoint or is for other controllers."""
+    try:
+        if list(checkpoint['controllers']) != list(names):
+            raise ValueError(f"checkpoint controllers {checkpoint['controllers']} differ from {list(names)}")
+        learner.load_state_dict(checkpoint['learner'])
+        return int(checkpoint['episodes']), int(checkpoint['ticks'])
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f'not a mixer checkpoint ({type(exc).__name__}: {exc})') from None
 
 
 def command_values(msg) -> list:

@@ -40,7 +40,7 @@ from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Bool, Float64MultiArray, MultiArrayDimension, String
+from std_msgs.msg import Bool, Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
 from .cdr import NUMBER_READERS, STAMP, JointStatePacker, parse_joint_state, parse_wrench_force_x, stamp_reader
@@ -50,8 +50,8 @@ from .files import atomic_write_json
 from .mixer import WATCHDOG_S, Mixer, Phase, command_values
 from .mixer_parameters import MixerParameters
 from .ros_types import message_class, type_name
-from .ros_util import (LATCHED_QOS, STREAM_QOS, check_known_parameters, check_params_files,
-                       fail, set_stamp, spin, stamp_ns, with_cli_overrides)
+from .ros_util import (LATCHED_QOS, STREAM_QOS, ThrottledLog, check_known_parameters, check_params_files, fail,
+                       probabilities_message, progress_message, set_stamp, spin, stamp_ns, with_cli_overrides)
 
 # The action row a command carries, by plant/admissible's ``encoding``, read from the bytes.
 ACTION_ROWS = {'position': lambda buf: parse_joint_state(buf)[1],
@@ -97,7 +97,7 @@ class MixerNode(MixerParameters, Node):
         self.done = Future()
         self._warned_unkeyed = False
         self._keyed_wait_t0 = None
-        self._throttled = {}
+        self._log = ThrottledLog(self.get_logger())
         self._resolved_names = {}
         if cfg.fleet_learner:  # a fleet group: the learner node plans, this mixer plays
             self.fleet = FleetLink(self, cfg)
@@ -344,16 +344,11 @@ class MixerNode(MixerParameters, Node):
         self.pub_selected.publish(self._selected_packers[index].pack(sec, nanosec, (float(index),)))
 
     def publish_probabilities(self, probabilities):
-        msg = Float64MultiArray(data=[float(x) for x in probabilities])
-        msg.layout.dim = [MultiArrayDimension(label=','.join(self.names), size=len(self.names),
-                                              stride=len(self.names))]
-        self.pub_probs.publish(msg)
+        self.pub_probs.publish(probabilities_message(self.names, probabilities))
 
     def publish_progress(self, iteration, episodes, mean_return, ticks):
-        msg = JointState(name=['iteration', 'episode', 'mean_return', 'ticks'],
-                         position=[float(iteration), float(episodes), float(mean_return), float(ticks)])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self.pub_progress.publish(msg)
+        self.pub_progress.publish(progress_message(self.get_clock().now().to_msg(), iteration, episodes, mean_return,
+                                                   ticks))
 
     def _diagnostics_timer(self):
         if not self.mixer.done and self.mixer.phase is not Phase.WAITING:
@@ -390,20 +385,7 @@ class MixerNode(MixerParameters, Node):
             atomic_write_json(self.cfg.result_path, result if result is not None else self.mixer.result())
 
     def log(self, level, text, throttle_s=0.0, key=None):
-        if throttle_s:
-            key = key or text
-            now = time.monotonic()
-            if now - self._throttled.get(key, -1e18) < throttle_s:
-                return
-            self._throttled[key] = now
-        # one call site per severity: rclpy refuses a call site whose severity changes
-        logger = self.get_logger()
-        if level == 'info':
-            logger.info(text)
-        elif level == 'warn':
-            logger.warning(text)
-        else:
-            logger.error(text)
+        self._log(level, text, throttle_s, key)
 
     def foreign_types(self):
         cfg = self.cfg
@@ -431,6 +413,14 @@ class MixerNode(MixerParameters, Node):
 
     def result(self) -> dict:
         return self.mixer.result()
+
+    def end_run(self) -> None:
+        """The process stops (SIGINT, or its mixer is done): keep what was learned, and a fleet group
+        says it leaves (its plan goes to another group now, not after group_timeout)."""
+        if not self.mixer.done:
+            self.write_result()  # interrupted
+            if self.fleet is not None and self.mixer.phase is not Phase.WAITING:
+                self.fleet.leave()
 
     def _load_checkpoint(self):
         path = self.cfg.checkpoint_path
@@ -468,10 +458,7 @@ def main(args=None):
     try:
         spin([node], node.executor_kind, until=node.done)
     finally:
-        if not node.mixer.done:
-            node.write_result()  # interrupted: keep what was learned
-            if node.fleet is not None and node.mixer.phase is not Phase.WAITING:
-                node.fleet.leave()  # its plan goes to another group now, not after group_timeout
+        node.end_run()
         node.get_logger().info(f'mixer stopped after {time.monotonic() - t0:.1f} s, {node.mixer.ticks} ticks')
         node.destroy_node()
         rclpy.try_shutdown()

@@ -15,38 +15,62 @@ from rclpy.parameter import Parameter
 
 from .config import DYNAMIC_PARAMETERS, INPUT_DEFAULTS, MIXER_PARAMETERS, MixerConfig
 
-__all__ = ['MixerParameters']
+__all__ = ['MixerParameters', 'declare_specs', 'declare_value', 'ARRAY_TYPES']
+
+
+#: Parameters declared by type, with no default value: (type, what a value must be).
+ARRAY_TYPES = {'controllers': (Parameter.Type.STRING_ARRAY, 'a list of controller names (strings)'),
+               'theta': (Parameter.Type.DOUBLE_ARRAY, 'a list of numbers')}
+
+
+def declare_value(node, key, default, descriptor):
+    """Declare one parameter on ``node``. A double also takes an integer (``timeout: 1``), as the
+    sim nodes do; anything else of the wrong type is refused naming the parameter."""
+    if isinstance(default, float):
+        descriptor.dynamic_typing = True
+        value = node.declare_parameter(key, default, descriptor).value
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f'parameter {key!r} must be a number, got {value!r}')
+        return float(value)
+    try:
+        return node.declare_parameter(key, default, descriptor).value
+    except InvalidParameterTypeException as exc:
+        raise ValueError(f'parameter {key!r} has the wrong type: {exc}') from None
+
+
+def declare_specs(node, specs, read_only: bool = False) -> dict:
+    """Declare every :class:`~improper_mixer.config.ParameterSpec` of ``specs`` on ``node`` with its
+    description (the array ones by type: unset, they are ``[]`` / None); returns name -> value."""
+    values = {}
+    for spec in specs:
+        descriptor = ParameterDescriptor(description=spec.description, read_only=read_only)
+        if spec.name in ARRAY_TYPES:  # no default value: declared by type
+            kind, what = ARRAY_TYPES[spec.name]
+            try:
+                node.declare_parameter(spec.name, kind, descriptor)
+                values[spec.name] = list(node.get_parameter(spec.name).value or [])
+            except ParameterUninitializedException:
+                values[spec.name] = [] if spec.name == 'controllers' else None
+            except InvalidParameterTypeException as exc:
+                raise ValueError(f'parameter {spec.name!r} must be {what}: {exc}') from None
+            continue
+        values[spec.name] = declare_value(node, spec.name, spec.default, descriptor)
+    return values
 
 
 class MixerParameters:
     """Declares, describes and changes the mixer's parameters (needs ``self.mixer`` and ``self.cfg``
     once configured)."""
 
-    _ARRAY_TYPES = {'controllers': (Parameter.Type.STRING_ARRAY, 'a list of controller names (strings)'),
-                    'theta': (Parameter.Type.DOUBLE_ARRAY, 'a list of numbers')}
-
     def _declare_parameters(self) -> dict:
-        values = {}
         self._specs = {spec.name: spec for spec in MIXER_PARAMETERS}
-        for spec in MIXER_PARAMETERS:
-            descriptor = ParameterDescriptor(description=spec.description)
-            if spec.name in self._ARRAY_TYPES:  # no default value: declared by type
-                kind, what = self._ARRAY_TYPES[spec.name]
-                try:
-                    self.declare_parameter(spec.name, kind, descriptor)
-                    values[spec.name] = list(self.get_parameter(spec.name).value or [])
-                except ParameterUninitializedException:
-                    values[spec.name] = [] if spec.name == 'controllers' else None
-                except InvalidParameterTypeException as exc:
-                    raise ValueError(f'parameter {spec.name!r} must be {what}: {exc}') from None
-                continue
-            values[spec.name] = self._declare(spec.name, spec.default, descriptor)
+        values = declare_specs(self, MIXER_PARAMETERS)
         for n in dict.fromkeys(values['controllers']):  # MixerConfig names a duplicate or empty entry
             if n:
-                values[f'inputs.{n}.topic'] = self._declare(
-                    f'inputs.{n}.topic', f'{n}/command', ParameterDescriptor(description=f"topic of {n}'s commands"))
-                values[f'inputs.{n}.timeout'] = self._declare(
-                    f'inputs.{n}.timeout', INPUT_DEFAULTS['timeout'],
+                values[f'inputs.{n}.topic'] = declare_value(
+                    self, f'inputs.{n}.topic', f'{n}/command', ParameterDescriptor(description=f"topic of {n}'s commands"))
+                values[f'inputs.{n}.timeout'] = declare_value(
+                    self, f'inputs.{n}.timeout', INPUT_DEFAULTS['timeout'],
                     ParameterDescriptor(description=f's within which {n} must answer a tick, else it is masked '
                                                     '(> 0); applies at once'))
         return values
@@ -91,17 +115,3 @@ class MixerParameters:
         self.mixer.reconfigure(cfg)
         self.get_logger().info('applied ' + ', '.join(f'{k}={v!r}' for k, v in changed.items()))
         return SetParametersResult(successful=True)
-
-    def _declare(self, key, default, descriptor):
-        """Declare one parameter. A double also takes an integer (``timeout: 1``), as the sim
-        nodes do; anything else of the wrong type is refused naming the parameter."""
-        if isinstance(default, float):
-            descriptor.dynamic_typing = True
-            value = self.declare_parameter(key, default, descriptor).value
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f'parameter {key!r} must be a number, got {value!r}')
-            return float(value)
-        try:
-            return self.declare_parameter(key, default, descriptor).value
-        except InvalidParameterTypeException as exc:
-            raise ValueError(f'parameter {key!r} has the wrong type: {exc}') from None

@@ -6,11 +6,14 @@ import os
 import signal
 import sys
 import threading
+import time
 
 import rclpy
 import yaml
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from .files import load_yaml_strict
 
@@ -312,3 +315,43 @@ def section_node_names(argv) -> set:
 def check_node_parameters(node, argv) -> None:
     """:func:`check_known_parameters` for the simulator and controller nodes (shared keys allowed)."""
     check_known_parameters(node, argv, allow_shared=True)
+
+
+# -- shared by the mixer and learner nodes ----------------------------------------------------------
+class ThrottledLog:
+    """``log(level, text, throttle_s=0.0, key=None)`` on a node's logger: level info | warn | error,
+    at most once per ``throttle_s`` per ``key`` (default: the text)."""
+
+    def __init__(self, logger):
+        self.logger = logger
+        self._last = {}
+
+    def __call__(self, level: str, text: str, throttle_s: float = 0.0, key: str | None = None) -> None:
+        if throttle_s:
+            key = key or text
+            now = time.monotonic()
+            if now - self._last.get(key, -1e18) < throttle_s:
+                return
+            self._last[key] = now
+        # one call site per severity: rclpy refuses a call site whose severity changes
+        if level == 'info':
+            self.logger.info(text)
+        elif level == 'warn':
+            self.logger.warning(text)
+        else:
+            self.logger.error(text)
+
+
+def probabilities_message(names, probabilities):
+    """std_msgs/Float64MultiArray of a mixture: ``layout.dim[0].label`` = the comma-joined names."""
+    msg = Float64MultiArray(data=[float(x) for x in probabilities])
+    msg.layout.dim = [MultiArrayDimension(label=','.join(names), size=len(names), stride=len(names))]
+    return msg
+
+
+def progress_message(stamp, iteration, episodes, mean_return, ticks):
+    """sensor_msgs/JointState ``[iteration, episode, mean_return, ticks]`` stamped ``stamp`` (a Time msg)."""
+    msg = JointState(name=['iteration', 'episode', 'mean_return', 'ticks'],
+                     position=[float(iteration), float(episodes), float(mean_return), float(ticks)])
+    msg.header.stamp = stamp
+    return msg
