@@ -97,6 +97,8 @@ class MixerNode(MixerParameters, Node):
         self.done = Future()
         self._warned_unkeyed = False
         self._keyed_wait_t0 = None
+        self._admissible_wait_t0 = None
+        self._admissible_warned = False
         self._log = ThrottledLog(self.get_logger())
         self._resolved_names = {}
         if cfg.fleet_learner:  # a fleet group: the learner node plans, this mixer plays
@@ -134,8 +136,9 @@ class MixerNode(MixerParameters, Node):
         if cfg.lock_topic:
             self.create_subscription(Bool, cfg.lock_topic, lambda msg: mixer.on_lock(msg.data), 10)
         self._admissible = None
-        if cfg.admissible_topic:
-            self.create_subscription(String, cfg.admissible_topic, self._on_admissible, LATCHED_QOS)
+        self._admissible_heard = False
+        self.sub_admissible = (self.create_subscription(String, cfg.admissible_topic, self._on_admissible, LATCHED_QOS)
+                               if cfg.admissible_topic else None)
         self.reset_client = self.create_client(Trigger, cfg.reset_service) if cfg.reset_service else None
         self.reset_episode_client = (self.create_client(SetParameters, cfg.reset_episode_service)
                                      if cfg.reset_episode_service else None)
@@ -189,6 +192,7 @@ class MixerNode(MixerParameters, Node):
     def _on_admissible(self, msg):
         """The plant's admissible commands (latched JSON, see improper_mixer.plants.admissible_commands)."""
         from .plants import command_problem
+        self._admissible_heard = True
         try:
             desc = json.loads(msg.data)
             if desc.get('command_type', self.cfg.command_type) != self.cfg.command_type:
@@ -273,8 +277,26 @@ class MixerNode(MixerParameters, Node):
                 self._keyed_wait_t0 = time.monotonic()
             if time.monotonic() - self._keyed_wait_t0 < _KEYED_RESET_WAIT_S:
                 missing.append(f'the service {self.resolve_service_name(self.reset_episode_client.srv_name)}')
+        if (self.sub_admissible is not None and not self._admissible_heard
+                and self.sub_admissible.get_publisher_count()):
+            # the plant publishes its admissible commands (latched): the first commands must be
+            # checked against them, so give the latched sample a moment to arrive
+            if self._admissible_wait_t0 is None:
+                self._admissible_wait_t0 = time.monotonic()
+            if time.monotonic() - self._admissible_wait_t0 < _KEYED_RESET_WAIT_S:
+                missing.append(f'the plant\'s admissible commands on {self.sub_admissible.topic_name}')
+            elif not self._admissible_warned:
+                self._admissible_warned = True
+                self.get_logger().warning(
+                    f'{self.sub_admissible.topic_name} has a publisher but sent nothing in {_KEYED_RESET_WAIT_S} s '
+                    '(is it latched: transient_local, reliable?): commands are not checked against it until it does')
         if self.cfg.lockstep:
             # otherwise the first state or command can be lost to discovery and the loop never starts
+            for inp, sub in zip(cfg.inputs, self._input_subs):
+                # the graph lists the controller's publisher before this subscription has matched it:
+                # its first commands would be lost and it would miss the first ticks
+                if not sub.get_publisher_count() and self.get_publishers_info_by_topic(sub.topic_name):
+                    missing.append(f'a match with the publisher on {sub.topic_name} (input {inp.name!r})')
             if not self.sub_state.get_publisher_count():
                 missing.append(f'a publisher on {self.sub_state.topic_name}')
             if not self.sub_reward.get_publisher_count():  # a first reward lost to discovery is a lost tick

@@ -7,4 +7,6 @@ bash "$root/scripts/setup.sh"
 # shellcheck disable=SC1091
 . "$root/scripts/env.sh"
 cd "$root"
-exec python -m pytest -q -p no:cacheprovider "$@" test
+# Two workers, a test file each at a time (module fixtures stay in one worker; conftest gives each
+# worker its own ROS domains). IMPROPER_MIXER_TEST_WORKERS=0 runs in this process, one test at a time.
+exec python -m pytest -q -p no:cacheprovider -n "${IMPROPER_MIXER_TEST_WORKERS:-2}" --dist loadfile "$@" test

@@ -18,13 +18,19 @@ os.environ.setdefault('HOME', str(ROOT))
 os.environ.setdefault('ROS_LOG_DIR', str(ROOT / 'log' / 'ros'))
 os.environ.setdefault('MPLBACKEND', 'Agg')
 
-# Each test graph gets its own domain: pytest-xdist workers and repeated runs do not collide.
-_DOMAINS = itertools.count(1 + (os.getpid() * 7) % 90)
+# Each test graph gets its own domain. pytest-xdist workers take disjoint residues of 1..100
+# (worker k of W: the domains d with (d - 1) % W == k), so two graphs running at once never share
+# a domain; a worker's start within its share is pid-based, so repeated runs do not reuse the
+# domain a leftover process of the last run might still be in.
+_WORKER = int(os.environ.get('PYTEST_XDIST_WORKER', 'gw0').lstrip('gw') or 0)
+_WORKERS = max(1, int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1')))
+_SHARE = 100 // _WORKERS
+_DOMAINS = itertools.count((os.getpid() * 7) % _SHARE)
 
 
 def fresh_domain() -> int:
     """A ROS_DOMAIN_ID (1..100) no other graph of this test run has used (also for module fixtures)."""
-    return 1 + (next(_DOMAINS) - 1) % 100
+    return 1 + _WORKER + _WORKERS * (next(_DOMAINS) % _SHARE)
 
 
 def installed_executable(name: str) -> str:

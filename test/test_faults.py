@@ -64,9 +64,9 @@ def resent(ticks: Ticks) -> int:
 def check_forwarded_commands(ticks: Ticks, allow_safe: bool = False):
     """Every stamp was forwarded once (or resent unchanged), and the command is the finally
     selected controller's for that stamp (or, with allow_safe, the safe command: an empty service
-    vector). Returns the number of ticks checked. A tick whose controller command the probe did
-    not receive (a restarted process's writer not yet matched with the probe, or a message the
-    loaded probe lost) cannot be checked: at most 10, or 5 % of the ticks."""
+    vector). Returns the number of ticks checked. A tick whose controller command or selection the
+    probe did not receive (a restarted process's writer not yet matched with the probe, or a message
+    the loaded probe lost) cannot be checked: at most 10, or 5 % of the ticks."""
     first = max(min(v) for v in ticks.ctrl.values() if v) if any(ticks.ctrl.values()) else 0
     checked = unobserved = 0
     for stamp, fwd in ticks.forwarded.items():
@@ -79,8 +79,7 @@ def check_forwarded_commands(ticks: Ticks, allow_safe: bool = False):
         if stamp < first:
             continue  # before the probe had matched every controller's publisher
         sel = ticks.selections.get(stamp)
-        assert sel, f'tick {stamp} forwarded without a selection'
-        if ticks.ctrl[sel[-1]].get(stamp) is None:
+        if not sel or ticks.ctrl[sel[-1]].get(stamp) is None:   # the probe lost mixer/selected or the command
             unobserved += 1
             continue
         assert ticks.ctrl[sel[-1]].get(stamp) == pos, \
@@ -126,18 +125,22 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
         probe.wait_for(lambda: probe.publisher_gids(f'{victim}/command') - old_gids, 30,
                        f'the restarted {victim} on the graph', g)
         back = {}
+        tk = Ticks(probe, names)
+        checked_upto = len(tk.order)
 
         def forwarded_again():
             # the restarted victim selected and its command forwarded for some tick
-            nonlocal cstart
+            nonlocal cstart, checked_upto
             items, cstart = new_items(probe.ctrl[victim], cstart)
             for t, b in items:
                 back.setdefault('first', t)
             if 'first' not in back:
                 return False
-            tk = Ticks(probe, names)
-            return any(tk.selections.get(s, [None])[-1] == victim and tk.ctrl[victim].get(s) == f[0][1]
-                       for s, f in tk.forwarded.items() if f[0][0] >= back['first'])
+            tk.update()
+            # forwarded ticks the last poll had no selection or command for are checked again
+            recent, checked_upto = tk.order[checked_upto:], max(checked_upto, len(tk.order) - 200)
+            return any(t >= back['first'] and tk.selections.get(s, [None])[-1] == victim
+                       and tk.ctrl[victim].get(s) == pos for t, s, pos in recent)
         probe.wait_for(forwarded_again, 60, f'the restarted {victim} to be selected and forwarded', g)
         t_again = time.monotonic()
         probe.wait_for(lambda: level(probe, victim, t_again) == OK, 30, f'/diagnostics: {victim} OK again', g)

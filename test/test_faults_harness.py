@@ -311,28 +311,42 @@ class Probe:
 
 # -- analysis ---------------------------------------------------------------------------------------
 class Ticks:
-    """What the probe saw, indexed by tick stamp."""
+    """What the probe saw, indexed by tick stamp. :meth:`update` adds what came since (polls that
+    re-parse the whole history hold the GIL long enough to starve the probe's spin thread)."""
 
     def __init__(self, probe: Probe, names):
+        self.probe = probe
         self.names = list(names)
         self.forwarded = {}   # stamp -> [(t, position)]
         self.order = []       # (t, stamp, position) in arrival order
-        for t, b in list(probe.commands):
+        self.selections = {}  # stamp -> [name, ...] in the order the mixer published them
+        self.selection_t = {}  # stamp -> arrival time of its first selection
+        self.ctrl = {n: {} for n in probe.ctrl}
+        self.ctrl_times = {n: [] for n in probe.ctrl}
+        self.states = []
+        self._seen = {'commands': 0, 'selected': 0, 'states': 0, **{('ctrl', n): 0 for n in probe.ctrl}}
+        self.update()
+
+    def _new(self, key, seq):
+        items = seq[self._seen[key]:]   # the probe's lists are append-only
+        self._seen[key] += len(items)
+        return items
+
+    def update(self) -> 'Ticks':
+        probe = self.probe
+        for t, b in self._new('commands', probe.commands):
             s, pos = raw_stamp(b), raw_position(b)
             self.forwarded.setdefault(s, []).append((t, pos))
             self.order.append((t, s, pos))
-        self.selections = {}  # stamp -> [name, ...] in the order the mixer published them
-        self.selection_t = {}  # stamp -> arrival time of its first selection
-        for t, b in list(probe.selected):  # position = [index of the controller in the mixer's list]
+        for t, b in self._new('selected', probe.selected):  # position = [index in the mixer's list]
             self.selections.setdefault(raw_stamp(b), []).append(self.names[int(raw_position(b)[0])])
             self.selection_t.setdefault(raw_stamp(b), t)
-        self.ctrl = {n: {} for n in probe.ctrl}
-        self.ctrl_times = {n: [] for n in probe.ctrl}
         for n, items in probe.ctrl.items():
-            for t, b in list(items):
+            for t, b in self._new(('ctrl', n), items):
                 self.ctrl[n][raw_stamp(b)] = raw_position(b)
                 self.ctrl_times[n].append((t, raw_stamp(b)))
-        self.states = [(t, raw_stamp(b)) for t, b in list(probe.states)]
+        self.states.extend((t, raw_stamp(b)) for t, b in self._new('states', probe.states))
+        return self
 
 
 def run_mixer_expecting_error(args, env, timeout: float = 30.0):

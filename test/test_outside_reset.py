@@ -162,11 +162,14 @@ def test_inadmissible_commands_are_rejected_by_the_mixer_and_never_reach_the_pla
     probe = Probe(ros_domain, g.ns, names)
     both = Node('both', namespace=g.ns, context=probe.ctx)
     pub = both.create_publisher(JointState, 'both/command', STREAM_QOS)
-    both.create_subscription(JointState, 'plant/state', lambda m: pub.publish(
+    hears = both.create_subscription(JointState, 'plant/state', lambda m: pub.publish(
         JointState(header=m.header, name=['queue_1', 'queue_2'], position=[1.0, 1.0])), STREAM_QOS)
     probe.add_node(both)
     try:
         g.start_all(skip=('mixer',))
+        # like the controller nodes, which the graph starts once they are up: it must hear the
+        # first state, or it misses ticks of a short run (240 ticks, well under a second)
+        probe.wait_for(lambda: hears.get_publisher_count() >= 1, 30, "the test's controller to match the plant", g)
         mixer = g.start('mixer', controllers=names, estimator='score', episodes=2, learning_rate=0.01,
                         iterations=4, result_path=str(tmp_path / 'mixer_result.json'))
         assert mixer.wait(120) == 0, g.logs()

@@ -34,6 +34,7 @@ from .reader import TopicInfo, bag_info, match_topics, read_messages
 __all__ = ['Replay', 'build_parser', 'replay_qos', 'main']
 
 CLOCK_TOPIC = '/clock'
+MATCH_SETTLE_S = 0.3   # see Replay.wait_for_subscribers
 
 
 def replay_qos(topic: TopicInfo, min_depth: int = 1000) -> QoSProfile:
@@ -99,12 +100,23 @@ class Replay(Node):
         self.published = 0
 
     def wait_for_subscribers(self, timeout: float) -> bool:
-        """Wait until every publisher has a matched subscription (at most ``timeout`` s)."""
+        """Wait until every publisher has a matched subscription (at most ``timeout`` s), and has
+        kept it for ``MATCH_SETTLE_S``.
+
+        A publisher counts a subscription as matched once it has discovered the reader; the reader
+        may not have discovered the publisher yet, and drops what comes before (volatile topics:
+        the first messages, the first ``/clock``, were lost that way). The settle covers that half."""
         deadline = time.monotonic() + timeout
         pubs = list(self._pubs.values()) + ([self._clock_pub] if self._clock_pub else [])
+        matched_since = None
         while time.monotonic() < deadline and self.context.ok():
             if all(p.get_subscription_count() > 0 for p in pubs):
-                return True
+                if matched_since is None:
+                    matched_since = time.monotonic()
+                if time.monotonic() - matched_since >= MATCH_SETTLE_S:
+                    return True
+            else:
+                matched_since = None
             time.sleep(0.01)
         return all(p.get_subscription_count() > 0 for p in pubs)
 
