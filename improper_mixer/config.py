@@ -116,8 +116,9 @@ MIXER_PARAMETERS = (
     _p('executor', 'events', 'rclpy executor: events or single'),
     _p('wait_for_observers', 0, 'start only when this many subscribers hear ~/selected (a recorder)',
        range=(0, 1 << 31)),
-    _p('exclusive_inputs', True, 'an input with more than one publisher is an intrusion: ERROR, and (true) none of '
-       'its commands is forwarded while it lasts (rclpy cannot tell which publisher sent a message)'),
+    _p('exclusive_inputs', True, 'an input with more than one publisher is a possible intrusion: ERROR, and (true) '
+       'its commands are forwarded only while they come from one writer (a run of DDS sequence numbers; a '
+       'restarted controller whose dead writer DDS still lists), never once two writers interleave'),
     _p('learning', True, 'update theta from episode returns; false: mix with the current theta (deploy)', True),
     _p('theta', None, 'initial theta, one per controller (unset: theta0 for every one)'),
     _p('on_finish', 'stop', 'after iterations: stop (the node exits) or freeze (keep mixing, learning off)'),

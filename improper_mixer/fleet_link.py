@@ -23,7 +23,7 @@ from std_msgs.msg import String
 
 from .fleet import STATUS_PERIOD_S, FleetClient, read_plan, read_theta
 from .mixer import Phase
-from .ros_util import LATCHED_QOS, STREAM_QOS
+from .ros_util import HISTORY_QOS, LATCHED_QOS, STREAM_QOS
 
 __all__ = ['FleetLink']
 
@@ -37,7 +37,7 @@ class FleetLink:
         base = cfg.fleet_learner
         self.group = node.get_fully_qualified_name()
         self.pub_status = node.create_publisher(String, f'{base}/group_status', STREAM_QOS)
-        self.pub_result = node.create_publisher(String, f'{base}/results', STREAM_QOS)
+        self.pub_result = node.create_publisher(String, f'{base}/results', HISTORY_QOS)   # a late recorder too
         theta0 = np.broadcast_to(np.asarray(cfg.learner.theta0, dtype=np.float64), (len(cfg.controllers),))
         self.client = FleetClient(
             self.group, len(cfg.controllers), lambda text: self.pub_status.publish(String(data=text)),

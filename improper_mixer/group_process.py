@@ -17,7 +17,7 @@ from rclpy.exceptions import ParameterException
 
 from . import scenarios
 from .graph_plan import plan_graph
-from .ros_util import check_params_files, fail, spin
+from .ros_util import check_params_files, fail, flush_publishers, spin
 
 __all__ = ['main']
 
@@ -55,6 +55,7 @@ def main(args=None):
         mixer.end_run()
         mixer.get_logger().info(f'group process stopped after {time.monotonic() - t0:.1f} s, '
                                 f'{mixer.mixer.ticks} ticks')
+        flush_publishers(nodes)
         for n in reversed(nodes):
             n.destroy_node()
         rclpy.try_shutdown()

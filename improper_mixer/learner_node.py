@@ -43,8 +43,9 @@ from .files import atomic_write_json
 from .fleet import THETA_PERIOD_S, FleetLearner, plan_message, read_result, read_status, theta_message
 from .mixer import learner_checkpoint, learner_report, restore_learner
 from .mixer_parameters import declare_specs
-from .ros_util import (LATCHED_QOS, STREAM_QOS, ThrottledLog, check_known_parameters, check_params_files, fail,
-                       probabilities_message, progress_message, spin, with_cli_overrides)
+from .ros_util import (HISTORY_QOS, LATCHED_QOS, STREAM_QOS, ThrottledLog, check_known_parameters,
+                       check_params_files, fail, flush_publishers, probabilities_message, progress_message, spin,
+                       with_cli_overrides)
 
 __all__ = ['LearnerNode', 'main']
 
@@ -97,7 +98,7 @@ class LearnerNode(Node):
         self._last_group_message = time.monotonic()
 
         self.pub_theta = self.create_publisher(String, '~/theta', LATCHED_QOS)
-        self.pub_plans = self.create_publisher(String, '~/plans', STREAM_QOS)
+        self.pub_plans = self.create_publisher(String, '~/plans', HISTORY_QOS)   # a late recorder too
         self.pub_probs = self.create_publisher(Float64MultiArray, '~/probabilities', LATCHED_QOS)
         self.pub_progress = self.create_publisher(JointState, '~/progress', LATCHED_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
@@ -268,6 +269,7 @@ def main(args=None):
             node._write_result()  # interrupted: keep what was learned
         node.get_logger().info(f'learner stopped after {time.monotonic() - t0:.1f} s, '
                                f'{node.fleet.learner.iteration} updates, {node.episodes} episodes')
+        flush_publishers([node])   # the final theta reaches a slow recorder
         node.destroy_node()
         rclpy.try_shutdown()
     sys.exit(node.exit_code)

@@ -90,6 +90,12 @@ WATCHDOG_S = 0.02
 # storm: the mixer pauses (safe commands) for PAUSE_S, then replays the episode.
 JUMP_S = 3.0
 STORM_MOVES, STORM_WINDOW_S, PAUSE_S = 3, 10.0, 5.0
+# An input with more than one matched publisher (exclusive_inputs): a DDS writer numbers what it
+# publishes 1, 2, 3, ..., so commands whose publication sequence numbers run on by exactly one come
+# from one writer. A second live writer breaks the run at once (its numbers interleave); a dead one
+# (a killed controller whose DDS participant has not yet timed out, ~20 s in Fast DDS) sends
+# nothing and leaves the run whole. After this many commands in one run the input is forwarded again.
+SINGLE_WRITER_RUN = 3
 # Selection-stream keys of episodes played without learning (deploy): apart from the learner's.
 DEPLOY_KEYS = 1 << 40
 # Diagnostic levels, as diagnostic_msgs/DiagnosticStatus numbers them.
@@ -148,10 +154,21 @@ class InputState:
     reject_reason: str = ''
     masked: bool = False
     publishers: int = 1      # matched publishers when its latest command came
-    intruded: int = 0        # commands that came while it had more than one publisher
+    intruded: int = 0        # commands not forwarded because it had more than one publisher
+    last_seq: int | None = None   # publication sequence number of its latest command (None: unknown)
+    writer_run: int = 0      # commands in a row whose sequence numbers ran on by one (one writer)
+    interleaved: int = 0     # breaks of that run while it had more than one publisher
+
+    def one_writer(self) -> bool:
+        """With several publishers matched, whether one writer alone sends: its latest commands
+        run on by one and no second writer has interleaved since the second publisher came."""
+        return self.writer_run >= SINGLE_WRITER_RUN and self.interleaved < 2
 
     def status(self, now: int) -> tuple:
         """(level, message) for /diagnostics."""
+        if self.publishers > 1 and self.one_writer():
+            return WARN, (f'{self.publishers} publishers on {self.topic}, but its commands come from one writer '
+                          '(a restarted controller whose old process DDS has not yet dropped?): forwarded')
         if self.publishers > 1:
             return ERROR, f'{self.publishers} publishers on {self.topic}: another node publishes as this controller'
         if self.masked:
@@ -307,26 +324,43 @@ class Mixer:
         else:
             self._begin_tick(stamp)
 
-    def on_command(self, i: int, stamp: int, numbers, payload, publishers: int = 1, inadmissible: str = '') -> None:
+    def on_command(self, i: int, stamp: int, numbers, payload, publishers: int = 1, inadmissible: str = '',
+                   seq: int | None = None) -> None:
         """Input ``i`` sent a command for the state stamped ``stamp``: ``numbers`` are its floats
         (validated here), ``payload`` what to forward (its bytes), ``publishers`` how many
-        publishers its topic had matched when it came (more than one: an intrusion),
+        publishers its topic had matched when it came (more than one: maybe an intrusion),
         ``inadmissible`` why the plant would refuse it ('' if it would not: see the node's check
-        against the plant's ``plant/admissible``)."""
+        against the plant's ``plant/admissible``), ``seq`` its writer's publication sequence number
+        (None: unknown; then a second publisher blocks the input while it lasts)."""
         if self.done:
             return
         inp = self.inputs[i]
         publishers = max(1, publishers)   # 0: its publisher left after sending (a queued message)
+        run_on = seq is not None and inp.last_seq is not None and seq == inp.last_seq + 1
+        inp.writer_run = inp.writer_run + 1 if run_on else 0
+        inp.last_seq = seq
         if publishers != inp.publishers:
             if publishers > 1:
-                self.out.log('error', f'{publishers} publishers on {inp.topic}, the input of {inp.name!r}: another '
-                                      'node publishes as this controller'
-                                      + ('; its commands are not forwarded while this lasts'
-                                         if self.cfg.exclusive_inputs else ''))
+                self.out.log('warn', f'{publishers} publishers on {inp.topic}, the input of {inp.name!r}: another '
+                                     'node may publish as this controller'
+                                     + (f'; its commands are forwarded only while they come from one writer '
+                                        f'({SINGLE_WRITER_RUN} in a row, by their DDS sequence numbers)'
+                                        if self.cfg.exclusive_inputs else ''))
             else:
                 self.out.log('info', f'{inp.topic} has one publisher again')
             inp.publishers = publishers
-        if publishers > 1 and self.cfg.exclusive_inputs:
+        if publishers == 1:
+            inp.interleaved = 0
+        elif seq is not None and not run_on:
+            # a restarted controller breaks the run once (its new writer starts again at 1); a
+            # second live writer breaks it at its first command and the first writer at its next
+            inp.interleaved += 1
+            if inp.interleaved == 2:
+                self.out.log('error', f'commands of two writers interleave on {inp.topic}, the input of '
+                                      f'{inp.name!r}: another node publishes as this controller'
+                                      + ('; not forwarded while it has more than one publisher'
+                                         if self.cfg.exclusive_inputs else ''))
+        if publishers > 1 and self.cfg.exclusive_inputs and not inp.one_writer():
             ok, reason = False, None   # which publisher sent it is unknown: never forwarded
             inp.intruded += 1
         else:

@@ -51,7 +51,8 @@ from .mixer import WATCHDOG_S, Mixer, Phase, command_values
 from .mixer_parameters import MixerParameters
 from .ros_types import message_class, type_name
 from .ros_util import (LATCHED_QOS, STREAM_QOS, ThrottledLog, check_known_parameters, check_params_files, fail,
-                       probabilities_message, progress_message, set_stamp, spin, stamp_ns, with_cli_overrides)
+                       flush_publishers, probabilities_message, progress_message, set_stamp, spin, stamp_ns,
+                       subscribe_with_info, with_cli_overrides)
 
 # The action row a command carries, by plant/admissible's ``encoding``, read from the bytes.
 ACTION_ROWS = {'position': lambda buf: parse_joint_state(buf)[1],
@@ -131,7 +132,7 @@ class MixerNode(MixerParameters, Node):
         if cfg.terminated_topic:
             self.create_subscription(Bool, cfg.terminated_topic, lambda msg: mixer.on_terminated(msg.data), STREAM_QOS)
         self._input_subs = [
-            self.create_subscription(self.command_cls, inp.topic, partial(self._on_command, i), STREAM_QOS, raw=True)
+            subscribe_with_info(self, self.command_cls, inp.topic, partial(self._on_command, i), STREAM_QOS, raw=True)
             for i, inp in enumerate(cfg.inputs)]
         if cfg.lock_topic:
             self.create_subscription(Bool, cfg.lock_topic, lambda msg: mixer.on_lock(msg.data), 10)
@@ -175,7 +176,7 @@ class MixerNode(MixerParameters, Node):
         return response
 
     # -- inputs: messages -> events --------------------------------------------------------------
-    def _on_command(self, i, buf):
+    def _on_command(self, i, buf, info):
         stamp, numbers = self._command_numbers(buf)
         problem = ''
         if self._admissible is not None:
@@ -185,9 +186,10 @@ class MixerNode(MixerParameters, Node):
                 problem = self._command_problem(self._admissible, row)
                 if len(self._admissible_rows) < 4096:
                     self._admissible_rows[row] = problem
-        # matched publishers now: rclpy's message info names no publisher, so a second one on the
-        # topic makes every message of it suspect (exclusive_inputs)
-        self.mixer.on_command(i, stamp, numbers, buf, self._input_subs[i].get_publisher_count(), problem)
+        # matched publishers now: rclpy's message info names no publisher, so with a second one on
+        # the topic only the writer's sequence numbers tell one writer from two (exclusive_inputs)
+        self.mixer.on_command(i, stamp, numbers, buf, self._input_subs[i].get_publisher_count(), problem,
+                              info.get('publication_sequence_number'))
 
     def _on_admissible(self, msg):
         """The plant's admissible commands (latched JSON, see improper_mixer.plants.admissible_commands)."""
@@ -482,6 +484,7 @@ def main(args=None):
     finally:
         node.end_run()
         node.get_logger().info(f'mixer stopped after {time.monotonic() - t0:.1f} s, {node.mixer.ticks} ticks')
+        flush_publishers([node])   # a slow recorder still gets the last ticks
         node.destroy_node()
         rclpy.try_shutdown()
     sys.exit(node.exit_code)

@@ -27,6 +27,15 @@ __all__ = ['check_params_files', 'with_cli_overrides', 'params_files', 'cli_para
 # covers only 0.1 s and whole blocks of ticks were lost from bags; 5000 covers seconds.
 STREAM_QOS = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE,
                         history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.VOLATILE)
+# The fleet's plans and results: like STREAM_QOS, but the writer keeps its last HISTORY_DEPTH
+# messages for transient-local readers (the recorder). A volatile reader drops what a writer sent
+# before the reader itself had matched that writer, and the writer's matched count, which the
+# groups wait on, says only that the writer has matched the reader: a recorder that matched one
+# group's results writer late had lost all of that group's results of a short run. The protocol's
+# own readers (learner, groups) stay volatile: live messages only.
+HISTORY_DEPTH = 1000
+HISTORY_QOS = QoSProfile(depth=HISTORY_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Latched: late joiners (ros2 topic echo, the recorder) get the last value.
 LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -57,6 +66,53 @@ _stop_requested = False
 # A node that has not exited this long after SIGINT/SIGTERM prints every thread's stack to stderr
 # (its log): improper-mixer-run gives a node 10 s, and a stop that hangs is otherwise silent.
 STOP_HANG_DUMP_S = 8.0
+
+
+def subscribe_with_info(node, msg_type, topic: str, callback, qos, raw: bool = False):
+    """A subscription whose ``callback(message, info)`` gets the rmw message info (a dict:
+    ``publication_sequence_number``, ``source_timestamp``, ...) under every executor.
+
+    rclpy takes any callback that accepts one argument for "message only", and rclpy 7.1.6's
+    EventsExecutor calls a with-info callback with the (message, info) tuple as a single
+    argument where the other executors pass two. So the callback type is set here and both call
+    forms are accepted.
+    """
+    from rclpy.subscription import Subscription
+
+    def message_and_info(*args):
+        message, info = args if len(args) == 2 else args[0]
+        callback(message, info)
+    sub = node.create_subscription(msg_type, topic, message_and_info, qos, raw=raw)
+    sub._callback_type = Subscription.CallbackType.WithMessageInfo
+    return sub
+
+
+# How long a stopping node waits for its reliable subscribers to acknowledge what it published.
+FLUSH_S = 1.0
+
+
+def flush_publishers(nodes, timeout: float = FLUSH_S) -> bool:
+    """Wait (at most ``timeout`` s in all) until every reliable publisher of ``nodes`` has been
+    acknowledged by its matched subscribers; True when all were.
+
+    A process that exits right after its last publish loses what a slow reader (a recorder, a
+    probe, ``ros2 bag record``) had not yet received: the samples die with the writer. Seen as
+    the tail of a run missing from an observer, and a bag without the learner's final theta.
+    """
+    from rclpy.duration import Duration
+    deadline = time.monotonic() + timeout
+    done = True
+    for node in nodes:
+        for pub in list(node.publishers):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            try:
+                if pub.qos_profile.reliability == ReliabilityPolicy.RELIABLE and pub.get_subscription_count():
+                    done = pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))) and done
+            except Exception:  # noqa: BLE001 - a context already shut down: nothing left to flush
+                return False
+    return done
 
 
 def _request_stop(signum, frame):  # noqa: ARG001 - signal handler signature

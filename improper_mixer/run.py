@@ -172,6 +172,10 @@ def build_plan(sc: scenarios.Scenario, args, result_path: str, bag_dir: str | No
         # a fleet has a sim time per group (each on its own clock topic): the recorder stamps by wall time
         recorder = {**shared, 'use_sim_time': not args.plants, 'bag': bag_dir, 'topics': [t for t, _ in rows],
                     'types': [ty for _, ty in rows], 'run_parameters': json.dumps(run_params, default=str)}
+        if args.plants:  # transient-local by design (ros_util.HISTORY_QOS, LATCHED_QOS): subscribed so, a
+            # writer the recorder matches late still hands it what it sent before
+            recorder['latched'] = ['mixer/probabilities', 'learner/theta', 'learner/probabilities',
+                                   'learner/progress', 'learner/plans', 'learner/results']
         for src in (sets.get('all', {}), sets.get('recorder', {})):
             recorder.update(src)
         plan.nodes.insert(0, PlannedNode('recorder', 'recorder', 'recorder', recorder))

@@ -31,8 +31,8 @@ from improper_mixer.cdr import STAMP as _STAMP
 from improper_mixer.cdr import (JointStatePacker, WrenchPacker, pack_clock, parse_joint_state,  # noqa: F401
                                 parse_wrench_force_x)
 from improper_mixer.ros_util import (CLOCK_QOS, DEFAULT_EXECUTOR, LATCHED_QOS, STREAM_QOS,  # noqa: F401
-                                     check_params_files, fail, make_executor, node_name_from_args, spin_nodes,
-                                     stamp_ns)
+                                     check_params_files, fail, flush_publishers, make_executor,
+                                     node_name_from_args, spin_nodes, stamp_ns)
 
 __all__ = ['STREAM_QOS', 'LATCHED_QOS', 'CLOCK_QOS', 'StateCodec', 'WrenchCommandCodec', 'JointCommandCodec', 'command_codec', 'JointStatePacker',
            'WrenchPacker', 'pack_clock', 'parse_joint_state', 'parse_wrench_force_x', 'declare_defaults',
@@ -345,6 +345,7 @@ def run_node(factory, args=None, name: str = 'node') -> int:
         closer = getattr(node, 'close', None)
         if closer is not None:
             closer()
+        flush_publishers([node])   # what a slow subscriber has not taken yet dies with the writer
         node.destroy_node()
         rclpy.try_shutdown()
     return int(getattr(node, 'exit_code', 0) or 0)

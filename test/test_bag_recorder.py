@@ -368,12 +368,14 @@ def test_a_flood_on_one_topic_does_not_starve_the_others_at_stop(tmp_path, graph
 
     flood_n, steady_n = 4000, 40
     bag = tmp_path / 'flood'
-    recorder = Recorder(context=graph.context, namespace='/ns', parameter_overrides=[
-        Parameter('bag', value=str(bag)), Parameter('topics', value=['flood', 'plant/command']),
-        Parameter('types', value=['std_msgs/msg/String'] * 2), Parameter('depth', value=flood_n)])
+    # the publishers first: the recorder subscribes a topic once it knows a publisher (with its
+    # QoS), and this one is never spun, so it subscribes at construction or never
     node = graph.node('talker', namespace='/ns')
     flood = node.create_publisher(String, 'flood', _durable(flood_n))
     steady = node.create_publisher(String, 'plant/command', _durable(steady_n))
+    recorder = Recorder(context=graph.context, namespace='/ns', parameter_overrides=[
+        Parameter('bag', value=str(bag)), Parameter('topics', value=['flood', 'plant/command']),
+        Parameter('types', value=['std_msgs/msg/String'] * 2), Parameter('depth', value=flood_n)])
     try:
         _wait_matched([flood, steady])
         msg = String(data='x' * 16)

@@ -7,8 +7,8 @@ executables (test_faults_harness.Graph) and a probe node in the test process
 (test_faults_harness.Probe) that matches forwarded commands to ticks by stamp:
 
 * a controller killed (SIGKILL) mid-run is masked, the run goes on with the live controllers,
-  /diagnostics shows it ERROR, a restarted process brings it back (OK) and it is selected again;
-  nothing forwarded while it was dead came from it;
+  /diagnostics shows it ERROR, a restarted process brings it back (OK, or WARN while DDS still
+  lists the dead writer) and it is selected again; nothing forwarded while it was dead came from it;
 * the mixer SIGKILLed mid-iteration and restarted with resume:=true finishes the run, losing at most
   the interrupted iteration, and its checkpoint is valid JSON at every moment;
 * a plant that stops (SIGSTOP) ends the run with a clear error and exit code 3.
@@ -28,7 +28,7 @@ rclpy = pytest.importorskip('rclpy')
 
 from test_faults_harness import Graph, Probe, Ticks, raw_position, raw_stamp, read_json  # noqa: E402
 
-OK, ERROR = 0, 2
+OK, WARN, ERROR = 0, 1, 2   # diagnostic_msgs levels
 TIMEOUT = 0.3          # per-controller deadline (s) in these tests
 
 
@@ -61,12 +61,13 @@ def resent(ticks: Ticks) -> int:
     return sum(len(f) - 1 for f in ticks.forwarded.values())
 
 
-def check_forwarded_commands(ticks: Ticks, allow_safe: bool = False):
+def check_forwarded_commands(ticks: Ticks, allow_safe: bool = False, unobservable=None):
     """Every stamp was forwarded once (or resent unchanged), and the command is the finally
     selected controller's for that stamp (or, with allow_safe, the safe command: an empty service
     vector). Returns the number of ticks checked. A tick whose controller command or selection the
     probe did not receive (a restarted process's writer not yet matched with the probe, or a message
-    the loaded probe lost) cannot be checked: at most 10, or 5 % of the ticks."""
+    the loaded probe lost) cannot be checked: at most 10, or 5 % of the ticks, besides those
+    ``unobservable(stamp, selected, t)`` names (the probe is known not to have matched the writer yet)."""
     first = max(min(v) for v in ticks.ctrl.values() if v) if any(ticks.ctrl.values()) else 0
     checked = unobserved = 0
     for stamp, fwd in ticks.forwarded.items():
@@ -80,7 +81,8 @@ def check_forwarded_commands(ticks: Ticks, allow_safe: bool = False):
             continue  # before the probe had matched every controller's publisher
         sel = ticks.selections.get(stamp)
         if not sel or ticks.ctrl[sel[-1]].get(stamp) is None:   # the probe lost mixer/selected or the command
-            unobserved += 1
+            if not (sel and unobservable is not None and unobservable(stamp, sel[-1], fwd[0][0])):
+                unobserved += 1
             continue
         assert ticks.ctrl[sel[-1]].get(stamp) == pos, \
             f'tick {stamp}: forwarded {pos}, not the command of {sel[-1]} ({ticks.ctrl[sel[-1]].get(stamp)})'
@@ -121,6 +123,7 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
         assert 'masked' in masked[1] and int(masked[2]['missed_ticks']) >= 1, masked
 
         cstart = len(probe.ctrl[victim])                # only the restarted process's commands count
+        t_restart = time.monotonic()
         g.start(victim)
         probe.wait_for(lambda: probe.publisher_gids(f'{victim}/command') - old_gids, 30,
                        f'the restarted {victim} on the graph', g)
@@ -143,7 +146,11 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
                        and tk.ctrl[victim].get(s) == pos for t, s, pos in recent)
         probe.wait_for(forwarded_again, 60, f'the restarted {victim} to be selected and forwarded', g)
         t_again = time.monotonic()
-        probe.wait_for(lambda: level(probe, victim, t_again) == OK, 30, f'/diagnostics: {victim} OK again', g)
+        # OK once DDS drops the killed process's writer (its participant's lease, ~20 s in Fast
+        # DDS); until then WARN: two publishers matched, one writer sending, forwarded
+        again = probe.wait_for(lambda: (lambda d: d if d and d[0] in (OK, WARN) else None)(
+            probe.diag(f'mixer: {victim}', t_again)), 30, f'/diagnostics: {victim} live again', g)
+        assert again[1] == 'live' or 'from one writer' in again[1], again
         mixer.signal(signal.SIGINT)
         rc = mixer.wait(60)
         assert rc == 0, g.logs()
@@ -156,8 +163,12 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
     assert result['exit_code'] == 0 and result['iterations'] >= 1
     assert result['missed_ticks'][names.index(victim)] >= 1
     assert result['safe_commands'] == 0
+    assert 'interleave' not in g['mixer'].log()   # the dead writer was never taken for a live second one
     ticks = Ticks(probe, names)
-    assert check_forwarded_commands(ticks) > 100
+    # the mixer forwards the restarted process's commands once it has matched its writer, which
+    # can be before this probe has (discovery is not symmetric): those ticks cannot be checked
+    assert check_forwarded_commands(ticks, unobservable=lambda s, sel, t: sel == victim and
+                                    t_restart <= t < back['first']) > 100
     # while the victim was dead (after the last tick its old process answered, until its first
     # command after the restart) every forwarded command came from a live controller
     t_back = back['first']

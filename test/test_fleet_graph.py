@@ -171,3 +171,44 @@ def test_the_learner_node_refuses_bad_parameters_with_one_line(ros_domain, insta
     assert proc.returncode == 2, proc.stdout + proc.stderr
     errors = [line for line in proc.stderr.splitlines() if 'error' in line]
     assert len(errors) == 1 and match in errors[0], proc.stderr
+
+
+def test_a_recorder_that_joins_late_gets_the_plans_and_results_sent_before_it(install_exe, ros_domain, tmp_path):
+    """`plans` and `results` are offered transient-local with a history: a recorder started after
+    the first update (it subscribes transient-local because every writer offers it, as rosbag2
+    does) still records every plan and result of the run, those of iteration 0 included."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+    iterations = 60   # ~6 s of updates after the first: the recorder's start-up and discovery fit in
+    cmd = fleet_cmd(install_exe, 'queues-equal-paper', 2, iterations, tmp_path, '--domain-id', str(ros_domain))
+    log = open(tmp_path / 'run.log', 'w+')
+    run = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    recorder = None
+    bag = tmp_path / 'late'
+    topics = [f'/queues_equal/learner/{t}' for t in ('plans', 'results')]
+    try:
+        _wait_for(tmp_path / 'logs' / 'learner.log', 'update 1:', run)
+        recorder = subprocess.Popen(
+            [install_exe('recorder'), '--ros-args', '-p', f'bag:={bag}', '-p', f'topics:=[{", ".join(topics)}]',
+             '-p', 'types:=[std_msgs/msg/String, std_msgs/msg/String]'],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        rc = run.wait(150)
+        assert rc == 0, (tmp_path / 'run.log').read_text()
+    finally:
+        for p in (run, recorder):
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGINT)
+        if recorder is not None:
+            out = recorder.communicate(timeout=30)[0]
+        log.close()
+    assert recorder.returncode == 0, out
+    result = json.loads((tmp_path / 'result.json').read_text())
+    store = get_typestore(Stores.ROS2_JAZZY)
+    got = {t: [] for t in topics}
+    with Reader(bag) as reader:
+        for conn, _, raw in reader.messages():
+            got[conn.topic].append(json.loads(store.deserialize_cdr(raw, conn.msgtype).data))
+    plans, results = got[topics[0]], got[topics[1]]
+    assert results and min(r['iteration'] for r in results) == 0, 'the results sent before the recorder started'
+    assert len({(r['iteration'], r['index']) for r in results}) == result['episodes']
+    assert {(p['iteration'], p['index']) for p in plans} == {(r['iteration'], r['index']) for r in results}

@@ -72,6 +72,9 @@ class World:
         self.steps = []             # (stamp, payload) of every command the plant stepped on
         self.answer = ['ok'] * n    # per controller: ok | silent | nan
         self.publishers = [1] * n   # matched publishers on each input topic
+        self.seq = [0] * n          # each controller's writer: its publication sequence number
+        self.rogue = [False] * n    # a second live writer answers on that input too
+        self.rogue_seq = [1000] * n
         self.reset_mode = 'ok'      # ok | refuse | silent | no_state
         self.plant_alive = True
         self.drop_next_command = False
@@ -132,7 +135,12 @@ class World:
         self.mixer.on_state(self.stamp)
         for i, how in enumerate(self.answer):
             if how == 'ok':
-                self.mixer.on_command(i, self.stamp, [float(i)], (i, self.stamp), self.publishers[i])
+                self.seq[i] += 1
+                self.mixer.on_command(i, self.stamp, [float(i)], (i, self.stamp), self.publishers[i], seq=self.seq[i])
+                if self.rogue[i]:
+                    self.rogue_seq[i] += 1
+                    self.mixer.on_command(i, self.stamp, [9.0], ('rogue', self.stamp), self.publishers[i],
+                                          seq=self.rogue_seq[i])
             elif how == 'nan':
                 self.mixer.on_command(i, self.stamp, [math.nan], ('nan', self.stamp))
 
@@ -570,24 +578,79 @@ def test_an_input_with_a_second_publisher_is_not_forwarded_while_it_lasts():
     w = World(n=2)
     w.start()
     w.wait(0.2)
-    w.publishers[0] = 2            # a rogue publishes on c0's topic too
+    w.publishers[0], w.rogue[0] = 2, True   # a rogue publishes on c0's topic too
     n = len(w.forwarded())
     w.wait(1.0)
-    assert all(p[0] == 1 for p in w.forwarded()[n:]) and len(w.forwarded()) > n
+    # c0's own command may still go out for the first tick (it came before the rogue's, in c0's
+    # run of sequence numbers); from the rogue's first command on, nothing of c0's input
+    assert not any(p[0] == 'rogue' for p in w.forwarded())
+    assert all(p[0] == 1 for p in w.forwarded()[n + 1:]) and len(w.forwarded()) > n + 1
     assert w.diag('c0')[1] == ERROR and '2 publishers' in w.diag('c0')[2]
     assert w.mixer.inputs[0].intruded > 0 and any('another node publishes' in t for _, t in w.logs)
+    w.rogue[0] = False             # the rogue stops sending but stays matched: still not forwarded
+    w.wait(1.0)
+    assert all(p[0] == 1 for p in w.forwarded()[n + 1:]) and w.diag('c0')[1] == ERROR
     w.publishers[0] = 1
     w.wait(1.0)
     assert any(p[0] == 0 for p in w.forwarded()[n:]) and w.diag('c0')[1] == OK
     check_invariants(w)
 
 
-def test_with_exclusive_inputs_false_a_second_publisher_is_reported_only():
-    w = World(n=2, exclusive_inputs=False)
+def test_a_restarted_controller_is_forwarded_while_its_dead_writer_is_still_matched():
+    """SIGKILL leaves the dead writer matched until DDS times its participant out (~20 s in Fast
+    DDS); the new writer numbers from 1 again. One writer sends: after SINGLE_WRITER_RUN commands
+    in a run the input is forwarded again, with WARN (not ERROR) in /diagnostics."""
+    from improper_mixer.mixer import SINGLE_WRITER_RUN
+    w = World(n=2)
     w.start()
-    w.publishers[0] = 2
+    w.wait(0.5)
+    w.publishers[0], w.seq[0] = 2, 0     # the restarted process's writer, the dead one still matched
+    n = len(w.forwarded())
     w.wait(1.0)
-    assert any(p[0] == 0 for p in w.forwarded()) and w.diag('c0')[1] == ERROR
+    c0 = [k for k, p in enumerate(w.forwarded()[n:]) if p[0] == 0]
+    assert c0, 'the restarted controller is never forwarded'
+    assert w.mixer.inputs[0].intruded <= SINGLE_WRITER_RUN   # only the commands before the run was long enough
+    level, text = w.diag('c0')[1:3]
+    assert level == WARN and 'from one writer' in text, (level, text)
+    assert not any('interleave' in t for _, t in w.logs)
+    check_invariants(w)
+
+
+@pytest.mark.parametrize('burst', [1, 5])
+def test_a_second_live_writer_is_never_forwarded_even_in_bursts(burst):
+    """A rogue that answers each state ``burst`` times in a row (its own run of sequence numbers)
+    still interleaves with the controller: none of its commands is ever forwarded."""
+    w = World(n=2)
+    w.start()
+    w.wait(0.2)
+    w.publishers[0] = 2
+    original = w.publish_state
+
+    def publish_with_bursts():
+        original()
+        for _ in range(burst - 1):
+            w.rogue_seq[0] += 1
+            w.mixer.on_command(0, w.stamp, [9.0], ('rogue', w.stamp), 2, seq=w.rogue_seq[0])
+    w.publish_state = publish_with_bursts
+    w.rogue[0] = True
+    w.wait(2.0)
+    assert not any(p[0] == 'rogue' for p in w.forwarded())
+    assert all(p[0] == 1 for p in w.forwarded()[-20:]) and w.diag('c0')[1] == ERROR
+    check_invariants(w)
+
+
+def test_without_sequence_numbers_a_second_publisher_blocks_the_input():
+    """An RMW that gives no publication sequence number (None): nothing tells one writer from
+    two, so a second publisher blocks the input while it lasts."""
+    w = World(n=2)
+    w.start()
+    w.wait(0.2)
+    original = w.mixer.on_command
+    w.mixer.on_command = lambda *a, **k: original(*a, **{**k, 'seq': None})
+    w.publishers[0] = 2
+    n = len(w.forwarded())
+    w.wait(1.0)
+    assert all(p[0] == 1 for p in w.forwarded()[n:]) and w.diag('c0')[1] == ERROR
 
 
 def test_a_command_limit_that_rejects_everything_ends_the_run_with_exit_code_2():

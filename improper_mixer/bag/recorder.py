@@ -14,10 +14,12 @@ topics : str or list of str
     Topic names, or ``all``. Required.
 types : list of str
     Message types, one per topic; missing ones are discovered from the graph (the topic is
-    subscribed as soon as a publisher appears).
+    subscribed as soon as a publisher appears). A topic of known type is subscribed as soon as a
+    publisher appears too, with the publishers' QoS (reliable / transient-local if all offer it),
+    as ``ros2 bag record`` does, unless it is ``latched``.
 latched : list of str
-    Topic suffixes subscribed ``transient_local`` so their last sample is received even when it
-    was published before the recorder started (default ``[mixer/probabilities]``).
+    Topic suffixes subscribed at once, ``transient_local``, before any publisher is known: their
+    last sample is received whenever it was published (default ``[mixer/probabilities]``).
 depth : int
     keep_last depth of every subscription (default 10000; 0 = keep_all).
 chunk_size : int
@@ -36,7 +38,8 @@ While it records, the bag directory is locked (see :class:`~improper_mixer.bag.w
 
 Log time (and publish time) is the receive time on the node clock: ``/clock`` when
 ``use_sim_time`` is true, else the system time. (The middleware's source/reception timestamps are
-not used: rclpy 7.1.6's EventsExecutor fails on callbacks that take a MessageInfo.)
+not used: rclpy 7.1.6's EventsExecutor mishandles callbacks that take a MessageInfo, which
+:func:`improper_mixer.ros_util.subscribe_with_info` works around for the mixer's inputs.)
 Under a standard rclpy executor each callback also takes every further message the middleware
 holds (``Subscription.handle.take_message``), which multiplies the rate the node keeps up with;
 the EventsExecutor takes messages itself. SIGINT/SIGTERM drain what the middleware already
@@ -206,11 +209,13 @@ class Recorder(Node):
         return value
 
     # ----------------------------------------------------------------- subscriptions
+    def _is_latched(self, name: str) -> bool:
+        return any(name.endswith('/' + s) or name == '/' + s for s in self._latched if s)
+
     def _qos_for(self, topic: _Topic):
         """Requested QoS (matching the publishers) and the offers to store, if known."""
         offers = self.get_publishers_info_by_topic(topic.name)
-        latched = any(topic.name.endswith('/' + s) or topic.name == '/' + s
-                      for s in self._latched if s)
+        latched = self._is_latched(topic.name)
         if offers:
             reliable = all(o.qos_profile.reliability == ReliabilityPolicy.RELIABLE
                            for o in offers)
@@ -263,7 +268,8 @@ class Recorder(Node):
         topic.handle = handle_one
         topic.subscription = self.create_subscription(
             message_class(topic.type_name), topic.name, on_message, request, raw=True)
-        self.get_logger().debug(f'subscribed {topic.name} [{topic.type_name}]')
+        self.get_logger().debug(f'subscribed {topic.name} [{topic.type_name}] {request.durability.name.lower()}'
+                                f' ({len(offers)} publishers known)')
 
     def _subscribe_known(self) -> None:
         pending = [t for t in self._topics.values() if t.subscription is None]
@@ -276,6 +282,13 @@ class Recorder(Node):
                     self._topics[name] = _Topic(name, types[0])
                     pending.append(self._topics[name])
         for topic in pending:
+            if (topic.type_name is not None and not self._is_latched(topic.name)
+                    and not self.get_publishers_info_by_topic(topic.name)):
+                # subscribed once a publisher is known, with its QoS, as rosbag2 does: a reader
+                # made before the offers are known is volatile and would miss what
+                # transient-local writers keep for late joiners (the fleet's plans and results;
+                # a recorder started into a loaded graph took over 2 s to discover their writers)
+                continue
             if topic.type_name is None:
                 types = graph.get(topic.name) if graph else None
                 if not types:
