@@ -183,7 +183,10 @@ def test_result_json_is_strict():
 
 
 def test_a_free_domain_skips_locked_and_used_ones():
-    candidates = range(221, 225)
+    from conftest import fresh_domain
+    # domains no other graph of this test run uses: improper-mixer-run's own picks (101..232) may
+    # be running in the other xdist worker, with their RTPS ports bound
+    candidates = [fresh_domain() for _ in range(4)]
     first, lock = run.pick_free_domain(candidates)
     try:
         # a second run (this test, as another claimant) gets another domain while the lock is held
