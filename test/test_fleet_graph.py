@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from test_run import FAITHFUL, offline_thetas
+from test_run import FAITHFUL, offline_thetas, patient_inputs
 
 CASES = {  # id: (FAITHFUL case, groups)
     'queues-equal-score-1': ('queues-equal-score', 1),
@@ -28,7 +28,7 @@ def fleet_cmd(install_exe, case, groups, iterations, out, *extra, bag=None):
     scenario, _, flags, _ = FAITHFUL[case]
     return [install_exe('improper-mixer-run'), scenario, '--plants', str(groups), '--iterations', str(iterations),
             *(['--bag', str(bag)] if bag else ['--no-bag']), '--no-evaluate', '--out', str(out), '--timeout', '150',
-            *flags, *extra]
+            *flags, *patient_inputs(scenario), *extra]
 
 
 def expected(case, iterations):

@@ -15,7 +15,7 @@ import time
 from improper_mixer import scenarios
 from improper_mixer.graph_plan import plan_fleet
 from netns_hosts import netns_hosts  # noqa: F401 - the fixture
-from test_run import offline_thetas
+from test_run import FAITHFUL_DEADLINE_S, offline_thetas
 
 from conftest import fresh_domain, installed_executable
 
@@ -26,7 +26,8 @@ def test_learner_and_two_groups_on_three_hosts_learn_exactly_as_on_one(netns_hos
     iterations = 2
     sc = scenarios.load_scenario('queues-equal')
     result_path = tmp_path / 'learner.json'
-    plan = plan_fleet(sc, 2, node_params={'mixer': {**mixer, 'iterations': iterations,
+    patient = {f'inputs.{n}.timeout': FAITHFUL_DEADLINE_S for n in sc.controller_names}  # see test_run
+    plan = plan_fleet(sc, 2, node_params={'mixer': {**mixer, **patient, 'iterations': iterations,
                                                     'result_path': str(result_path)}},
                       group_results=str(tmp_path / '{group}.json'))
     overrides = tmp_path / 'overrides.yaml'

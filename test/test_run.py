@@ -74,12 +74,26 @@ FAITHFUL = {
 }
 
 
+# A controller that misses its tick deadline is masked and the tick redrawn (tested in
+# test_faults): the numbers then differ from the offline run by design. A loaded test machine
+# (two xdist workers, a 3-group fleet: 13 processes on 2 cores) starved one past the default
+# 0.5 s, so the bit-for-bit tests give the controllers 10 s: a slow tick waits, none is masked.
+FAITHFUL_DEADLINE_S = 10.0
+
+
+def patient_inputs(scenario: str) -> list:
+    """``--set mixer.inputs.<c>.timeout=FAITHFUL_DEADLINE_S`` for each controller of the scenario."""
+    from improper_mixer import scenarios
+    return [a for name in scenarios.load_scenario(scenario).controller_names
+            for a in ('--set', f'mixer.inputs.{name}.timeout={FAITHFUL_DEADLINE_S}')]
+
+
 @pytest.mark.parametrize('case', list(FAITHFUL))
 def test_faithful_transport_graph_equals_offline(ros_domain, install_exe, tmp_path, case):
     scenario, layout, flags, (mixer, plant, controllers) = FAITHFUL[case]
     iterations = 3 if 'falls' not in case else 2
     proc, result = run_cli(install_exe, [scenario, '--iterations', str(iterations), '--no-bag', '--layout', layout,
-                                         *flags], tmp_path)
+                                         *flags, *patient_inputs(scenario)], tmp_path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     expect, steps = offline_thetas(scenario, iterations, mixer, plant, controllers)
     got = result['theta_history']
