@@ -12,12 +12,11 @@ from __future__ import annotations
 import sys
 import time
 
-import rclpy
 from rclpy.exceptions import ParameterException
 
 from . import scenarios
 from .graph_plan import plan_graph
-from .ros_util import check_params_files, fail, flush_publishers, spin
+from .ros_util import check_params_files, fail, init_or_fail, release_nodes, spin
 
 __all__ = ['main']
 
@@ -32,11 +31,9 @@ def main(args=None):
         check_params_files(argv)
         sc = scenarios.load_scenario(positional[0])
         specs = plan_graph(sc).nodes
-        rclpy.init(args=argv)
     except ValueError as exc:
         fail('fleet_group', str(exc))
-    except Exception as exc:  # noqa: BLE001 - rcl's argument errors (RCLError)
-        fail('fleet_group', f'cannot start with these arguments: {str(exc).splitlines()[0]}')
+    init_or_fail('fleet_group', argv)
     from .mixer_node import MixerNode
     from .run import build_node
     nodes = []
@@ -55,10 +52,7 @@ def main(args=None):
         mixer.end_run()
         mixer.get_logger().info(f'group process stopped after {time.monotonic() - t0:.1f} s, '
                                 f'{mixer.mixer.ticks} ticks')
-        flush_publishers(nodes)
-        for n in reversed(nodes):
-            n.destroy_node()
-        rclpy.try_shutdown()
+        release_nodes(nodes)
     sys.exit(mixer.exit_code)
 
 

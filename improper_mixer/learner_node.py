@@ -44,8 +44,8 @@ from .fleet import THETA_PERIOD_S, FleetLearner, plan_message, read_result, read
 from .mixer import learner_checkpoint, learner_report, restore_learner
 from .mixer_parameters import declare_specs
 from .ros_util import (HISTORY_QOS, LATCHED_QOS, STREAM_QOS, ThrottledLog, check_known_parameters,
-                       check_params_files, fail, flush_publishers, probabilities_message, progress_message, spin,
-                       with_cli_overrides)
+                       fail, init_or_fail, probabilities_message, progress_message,
+                       release_nodes, spin, with_cli_overrides)
 
 __all__ = ['LearnerNode', 'main']
 
@@ -250,13 +250,7 @@ class LearnerNode(Node):
 
 
 def main(args=None):
-    try:
-        check_params_files(sys.argv if args is None else args)
-        rclpy.init(args=args)
-    except ValueError as exc:
-        fail('learner', str(exc))
-    except Exception as exc:  # noqa: BLE001 - rcl's argument errors (RCLError)
-        fail('learner', f'cannot start with these arguments: {str(exc).splitlines()[0]}')
+    init_or_fail('learner', sys.argv if args is None else args)
     try:
         node = LearnerNode(argv=sys.argv if args is None else args)
     except (ValueError, ParameterException) as exc:
@@ -269,9 +263,7 @@ def main(args=None):
             node._write_result()  # interrupted: keep what was learned
         node.get_logger().info(f'learner stopped after {time.monotonic() - t0:.1f} s, '
                                f'{node.fleet.learner.iteration} updates, {node.episodes} episodes')
-        flush_publishers([node])   # the final theta reaches a slow recorder
-        node.destroy_node()
-        rclpy.try_shutdown()
+        release_nodes([node])   # the final theta reaches a slow recorder
     sys.exit(node.exit_code)
 
 

@@ -659,14 +659,18 @@ class Mixer:
         if self.phase is Phase.IDLE:
             self._start_episode()
 
+    def _announce_update(self, record, source: str = '') -> None:
+        """Publish and log the learner's update ``record`` (the mixer's own, or the fleet learner's)."""
+        self.out.publish_probabilities(self.learner.probabilities)
+        self.out.publish_progress(record.iteration, self.episodes, record.mean_return, self.ticks)
+        self.out.log('info', f'update {record.iteration}{source}: probabilities '
+                             f'{np.array2string(self.learner.probabilities, precision=3)} '
+                             f'mean return {record.mean_return:.3f}')
+
     def on_remote_update(self, record) -> None:
         """The fleet learner made an update (``record``, None if it only said it has finished)."""
         if record is not None:
-            self.out.publish_probabilities(self.learner.probabilities)
-            self.out.publish_progress(record.iteration, self.episodes, record.mean_return, self.ticks)
-            self.out.log('info', f'update {record.iteration} (fleet learner): probabilities '
-                                 f'{np.array2string(self.learner.probabilities, precision=3)} '
-                                 f'mean return {record.mean_return:.3f}')
+            self._announce_update(record, ' (fleet learner)')
         if self.phase is Phase.IDLE and self._iterations_reached():
             self._iterations_done()
 
@@ -776,11 +780,7 @@ class Mixer:
             return
         self.plan = None
         if record is not None:
-            self.out.publish_probabilities(self.learner.probabilities)
-            self.out.publish_progress(record.iteration, self.episodes, record.mean_return, self.ticks)
-            self.out.log('info', f'update {record.iteration}: probabilities '
-                                 f'{np.array2string(self.learner.probabilities, precision=3)} '
-                                 f'mean return {record.mean_return:.3f}')
+            self._announce_update(record)
             if self.cfg.checkpoint_path:
                 self.out.save_checkpoint(self.checkpoint())
             if self._iterations_reached():

@@ -50,9 +50,9 @@ from .files import atomic_write_json
 from .mixer import WATCHDOG_S, Mixer, Phase, command_values
 from .mixer_parameters import MixerParameters
 from .ros_types import message_class, type_name
-from .ros_util import (LATCHED_QOS, STREAM_QOS, ThrottledLog, check_known_parameters, check_params_files, fail,
-                       flush_publishers, probabilities_message, progress_message, set_stamp, spin, stamp_ns,
-                       subscribe_with_info, with_cli_overrides)
+from .ros_util import (LATCHED_QOS, STREAM_QOS, ThrottledLog, check_known_parameters, fail,
+                       init_or_fail, probabilities_message, progress_message, release_nodes, set_stamp, spin,
+                       stamp_ns, subscribe_with_info, with_cli_overrides)
 
 # The action row a command carries, by plant/admissible's ``encoding``, read from the bytes.
 ACTION_ROWS = {'position': lambda buf: parse_joint_state(buf)[1],
@@ -467,13 +467,7 @@ def _typed(key, name):
 
 
 def main(args=None):
-    try:
-        check_params_files(sys.argv if args is None else args)
-        rclpy.init(args=args)
-    except ValueError as exc:
-        fail('mixer', str(exc))
-    except Exception as exc:  # noqa: BLE001 - rcl's argument errors (RCLError)
-        fail('mixer', f'cannot start with these arguments: {str(exc).splitlines()[0]}')
+    init_or_fail('mixer', sys.argv if args is None else args)
     try:
         node = MixerNode(argv=sys.argv if args is None else args)
     except (ValueError, ParameterException) as exc:
@@ -484,9 +478,7 @@ def main(args=None):
     finally:
         node.end_run()
         node.get_logger().info(f'mixer stopped after {time.monotonic() - t0:.1f} s, {node.mixer.ticks} ticks')
-        flush_publishers([node])   # a slow recorder still gets the last ticks
-        node.destroy_node()
-        rclpy.try_shutdown()
+        release_nodes([node])   # a slow recorder still gets the last ticks
     sys.exit(node.exit_code)
 
 

@@ -189,6 +189,27 @@ def set_stamp(stamp, ns: int) -> None:
 FAIL_EXIT_DEADLINE_S = 15.0
 
 
+def init_or_fail(name: str, argv) -> None:
+    """``rclpy.init`` for a node process: a bad parameters file or bad ``--ros-args`` is one line
+    ``[<name>] error: ...`` and exit code 2 (:func:`fail`)."""
+    try:
+        check_params_files(argv)
+        rclpy.init(args=argv)
+    except ValueError as exc:
+        fail(name, str(exc))
+    except Exception as exc:  # noqa: BLE001 - rcl's argument errors (RCLError)
+        fail(name, f'cannot start with these arguments: {str(exc).splitlines()[0]}')
+
+
+def release_nodes(nodes) -> None:
+    """A node process's last step: flush the reliable publishers (:func:`flush_publishers`),
+    destroy the nodes, last built first, and shut rclpy down."""
+    flush_publishers(nodes)
+    for node in reversed(list(nodes)):
+        node.destroy_node()
+    rclpy.try_shutdown()
+
+
 def fail(node_name: str, message: str, code: int = 2):
     """Print a configuration error the way a user sees it, and exit with ``code``.
 

@@ -31,8 +31,8 @@ from improper_mixer.cdr import STAMP as _STAMP
 from improper_mixer.cdr import (JointStatePacker, WrenchPacker, pack_clock, parse_joint_state,  # noqa: F401
                                 parse_wrench_force_x)
 from improper_mixer.ros_util import (CLOCK_QOS, DEFAULT_EXECUTOR, LATCHED_QOS, STREAM_QOS,  # noqa: F401
-                                     check_params_files, fail, flush_publishers, make_executor,
-                                     node_name_from_args, spin_nodes, stamp_ns)
+                                     check_params_files, fail, init_or_fail, make_executor,
+                                     node_name_from_args, release_nodes, spin_nodes, stamp_ns)
 
 __all__ = ['STREAM_QOS', 'LATCHED_QOS', 'CLOCK_QOS', 'StateCodec', 'WrenchCommandCodec', 'JointCommandCodec', 'command_codec', 'JointStatePacker',
            'WrenchPacker', 'pack_clock', 'parse_joint_state', 'parse_wrench_force_x', 'declare_defaults',
@@ -319,13 +319,7 @@ def run_node(factory, args=None, name: str = 'node') -> int:
 
     argv = list(sys.argv if args is None else args)
     name = node_name_from_args(argv, name)
-    try:
-        check_params_files(argv)
-        rclpy.init(args=argv)
-    except ValueError as exc:
-        fail(name, str(exc))
-    except Exception as exc:  # noqa: BLE001 - rcl's argument errors (RCLError)
-        fail(name, f'cannot start with these arguments: {str(exc).splitlines()[0]}')
+    init_or_fail(name, argv)
     try:
         node = factory(argv)
     except (ValueError, ParameterException) as exc:  # a bad parameter: say which, without a traceback
@@ -345,7 +339,5 @@ def run_node(factory, args=None, name: str = 'node') -> int:
         closer = getattr(node, 'close', None)
         if closer is not None:
             closer()
-        flush_publishers([node])   # what a slow subscriber has not taken yet dies with the writer
-        node.destroy_node()
-        rclpy.try_shutdown()
+        release_nodes([node])   # what a slow subscriber has not taken yet dies with the writer
     return int(getattr(node, 'exit_code', 0) or 0)

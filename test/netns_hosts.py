@@ -169,30 +169,24 @@ def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int:
     :meth:`NetnsHosts.popen` starts it in a session of its own, so the group holds it and its
     children only.
     """
-    if proc.poll() is None:
-        try:
-            os.killpg(proc.pid, signal.SIGINT)
-        except ProcessLookupError:
-            pass
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            proc.wait(5.0)
-    return proc.returncode
+    return stop_processes([proc], timeout)[0]
+
+
+def _signal_session(proc: subprocess.Popen, sig: int) -> bool:
+    """``sig`` to the session of ``proc`` if it still runs (by its PID); whether it was sent."""
+    if proc.poll() is not None:
+        return False
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        return False
+    return True
 
 
 def stop_processes(procs: Sequence[subprocess.Popen], timeout: float = 10.0) -> list[int]:
     """:func:`stop_process` for several at once: SIGINT to all, one shared ``timeout``, then SIGKILL; exit codes."""
     for proc in procs:
-        if proc.poll() is None:
-            try:
-                os.killpg(proc.pid, signal.SIGINT)
-            except ProcessLookupError:
-                pass
+        _signal_session(proc, signal.SIGINT)
     deadline = time.monotonic() + timeout
     for proc in procs:
         try:
@@ -201,10 +195,7 @@ def stop_processes(procs: Sequence[subprocess.Popen], timeout: float = 10.0) -> 
             pass
     for proc in procs:
         if proc.poll() is None:
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+            _signal_session(proc, signal.SIGKILL)
             proc.wait(5.0)
     return [proc.returncode for proc in procs]
 

@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from test_run import FAITHFUL, offline_thetas, patient_inputs
+from test_run import FAITHFUL, logged_run, offline_thetas, patient_inputs
 
 CASES = {  # id: (FAITHFUL case, groups)
     'queues-equal-score-1': ('queues-equal-score', 1),
@@ -108,19 +108,12 @@ def test_a_group_killed_mid_run_loses_its_plan_and_the_numbers_stay(install_exe,
     iterations = 3
     cmd = fleet_cmd(install_exe, case, 3, iterations, tmp_path, '--set', 'mixer.episodes=6', '--episode-length', '100',
                     '--set', 'learner.group_timeout=2.0')
-    log = open(tmp_path / 'run.log', 'w+')
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    try:
+    with logged_run(cmd, tmp_path / 'run.log') as proc:
         # the moment update 1 is made, every group has just been given a plan of iteration 1
         _wait_for(tmp_path / 'logs' / 'learner.log', 'update 1:', proc)
         _kill_group(tmp_path, 'group_2')
         rc = proc.wait(120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-        log.seek(0)
-        text = log.read()
-        log.close()
+    text = (tmp_path / 'run.log').read_text()
     assert rc == 1, text   # nodes died: reported, not hidden
     assert "node 'group_2/mixer' failed" in text
     result = json.loads((tmp_path / 'result.json').read_text())
@@ -137,18 +130,12 @@ def test_the_learner_killed_and_resumed_from_its_checkpoint_gives_the_same_numbe
     case = 'queues-equal-paper'
     iterations = 3
     cmd = fleet_cmd(install_exe, case, 2, iterations, tmp_path)
-    log = open(tmp_path / 'run1.log', 'w+')
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    try:
+    with logged_run(cmd, tmp_path / 'run1.log') as proc:
         _wait_for(tmp_path / 'logs' / 'learner.log', 'update 1:', proc)
         checkpoint = json.loads((tmp_path / 'checkpoint.json').read_text())
         pids = json.loads((tmp_path / 'pids.json').read_text())
         os.killpg(pids['learner'], signal.SIGKILL)
         rc = proc.wait(60)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-        log.close()
     assert rc == 1
     assert checkpoint['learner']['iteration'] >= 1
     # the same command, resuming the learner: it replays the interrupted iteration with new groups

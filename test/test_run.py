@@ -7,6 +7,7 @@ real graph gives the same theta sequence as the offline batch run
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pathlib
@@ -108,12 +109,23 @@ def test_faithful_transport_graph_equals_offline(ros_domain, install_exe, tmp_pa
     assert result['c_bar'] == min(min(p[i] for i in support) for p in result['probability_history'])
 
 
+@contextlib.contextmanager
+def logged_run(cmd, log_path):
+    """``cmd`` (improper-mixer-run) in a session of its own, stdout and stderr to ``log_path``;
+    the session is SIGKILLed (by the run's PID) if it still runs when the block ends."""
+    with open(log_path, 'w') as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            yield proc
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+
+
 def test_sigint_stops_every_node_cleanly(ros_domain, install_exe, tmp_path):
     cmd = [install_exe('improper-mixer-run'), 'queues-lqf', '--iterations', '100000', '--out', str(tmp_path),
            '--bag', str(tmp_path / 'bag'), '--timeout', '120']
-    log = open(tmp_path / 'run.log', 'w+')
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    try:
+    with logged_run(cmd, tmp_path / 'run.log') as proc:
         mixer_log = tmp_path / 'logs' / 'mixer.log'
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
@@ -126,12 +138,7 @@ def test_sigint_stops_every_node_cleanly(ros_domain, install_exe, tmp_path):
         time.sleep(1.0)
         os.kill(proc.pid, signal.SIGINT)  # the orchestrator only: it stops the rest
         rc = proc.wait(60)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-        log.seek(0)
-        text = log.read()
-        log.close()
+    text = (tmp_path / 'run.log').read_text()
     assert rc == 130, text
     result = json.loads((tmp_path / 'result.json').read_text())
     codes = result['settings']['exit_codes']
