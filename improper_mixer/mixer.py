@@ -256,6 +256,7 @@ class Mixer:
         self.pending_t0 = 0
         self.outside_moves = 0       # times the plant moved without the mixer's command
         self.bad_rewards = 0         # non-finite rewards (their episodes were replayed)
+        self._first_state_replays = set()  # inputs an episode was replayed for (_first_state_lost)
         self.stall_t0 = 0
         self._moves = []             # steady times of the recent ones (storm detection)
         self.pause_until = 0
@@ -507,6 +508,8 @@ class Mixer:
             i = self.selected
             if now - self.tick_t0 > self._timeout_ns[i]:
                 inp = self.inputs[i]
+                if self._first_state_lost(i):
+                    return
                 inp.missed += 1
                 if not inp.masked:
                     self.out.log('warn', f'controller {inp.name!r} sent no command for the tick within '
@@ -719,6 +722,25 @@ class Mixer:
         self.forwarded = True
         self.awaiting_reward = True
         self.inputs[i].selected += 1
+
+    def _first_state_lost(self, i: int) -> bool:
+        """Input ``i``, drawn for an episode's first tick, missed its deadline having sent nothing
+        since the mixer started: its first state or its first command was most likely lost to
+        discovery (a writer counts a reader as matched before that reader has matched it, and a
+        volatile reader drops what came before its own match; the mixer's start only saw its own
+        side of each match). Replay the episode from its reset, once per input: the plan and its
+        keys are kept, so a keyed plant and the selection stream start again exactly as before and
+        the numbers do not change. True if it did."""
+        inp = self.inputs[i]
+        if (self.player.t > 0 or inp.latest is not None or i in self._first_state_replays
+                or self.cfg.reset_service is None):
+            return False
+        self._first_state_replays.add(i)
+        self.out.log('warn', f'controller {inp.name!r} has sent nothing since the mixer started and no command for '
+                             f"the episode's first state within {inp.timeout} s (its first state or command lost "
+                             'to discovery?): replaying the episode from its reset, once')
+        self._start_episode()
+        return True
 
     def _mask_and_redraw(self, i: int) -> None:
         self.selected = self.player.reselect(self._available_lockstep(exclude=i))

@@ -101,7 +101,10 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
     try:
         g.start_all(skip=('mixer',))
         # unbounded: the run lasts until the test has seen everything, then SIGINT stops it cleanly
-        mixer = g.start_observed(probe, **mixer_params(tmp_path, names, iterations=0))
+        # the live ones get a patient deadline: on a loaded machine two starved past TIMEOUT at
+        # once would stall the mixer (the safe command), which is right but not this test's case
+        patient = {f'inputs.{n}.timeout': 5.0 for n in names if n != victim}
+        mixer = g.start_observed(probe, **mixer_params(tmp_path, names, iterations=0, **patient))
         probe.wait_for(lambda: len(probe.selected) > 20, 30, 'the mixer to start learning', g)
         old_gids = probe.publisher_gids(f'{victim}/command')
         g[victim].signal(signal.SIGKILL)
@@ -169,15 +172,24 @@ def test_killed_controller_is_masked_and_restarted_controller_comes_back(ros_dom
     # can be before this probe has (discovery is not symmetric): those ticks cannot be checked
     assert check_forwarded_commands(ticks, unobservable=lambda s, sel, t: sel == victim and
                                     t_restart <= t < back['first']) > 100
-    # while the victim was dead (after the last tick its old process answered, until its first
-    # command after the restart) every forwarded command came from a live controller
-    t_back = back['first']
-    old_last = max(s for t, s in ticks.ctrl_times[victim] if t < t_back)
-    dead_window = [(s, f[0][1]) for s, f in ticks.forwarded.items() if s > old_last and f[0][0] < t_back]
-    assert dead_window, 'nothing was forwarded while the controller was dead'
-    for s, pos in dead_window:
-        chosen = ticks.selections[s][-1]
-        assert chosen != victim and ticks.ctrl[chosen][s] == pos
+    # while the victim was dead every forwarded command came from a live controller. Dead: after
+    # the last tick its old process answered, until the restart (not until the probe first heard
+    # the new process: the mixer may match the new writer first, discovery is not symmetric, and
+    # rightly forward its commands before that).
+    old_last = max(s for t, s in ticks.ctrl_times[victim] if t < t_restart)
+    after = sorted(s for s, f in ticks.forwarded.items() if s > old_last and f[0][0] < t_restart)
+    if after and ticks.selections.get(after[0], [None])[-1] == victim and after[0] not in ticks.ctrl[victim]:
+        # the old process's last answer: a writer sends a sample to its readers one after another,
+        # and SIGKILL between the mixer and the probe leaves only the mixer with it
+        after = after[1:]
+    assert after, 'nothing was forwarded while the controller was dead'
+    for s in after:
+        if s not in ticks.selections:
+            continue      # the probe lost the selection: counted by check_forwarded_commands
+        chosen, pos = ticks.selections[s][-1], ticks.forwarded[s][0][1]
+        assert chosen != victim, (s, ticks.selections[s])
+        # so is a command of the chosen one the probe lost
+        assert ticks.ctrl[chosen].get(s, pos) == pos, (s, chosen, ticks.ctrl[chosen][s], pos)
     redraws = {s: v for s, v in ticks.selections.items() if len(v) > 1}
     assert any(v[0] == victim and v[-1] != victim for v in redraws.values()), redraws
     # the plant never saw a command that did not answer its current state, except the mixer's

@@ -261,8 +261,8 @@ def test_every_update_checkpoints_the_learner_with_its_history_and_restore_resum
 # -- dead and stale controllers --------------------------------------------------------------------
 def test_silent_controller_is_masked_after_its_timeout_redrawn_and_comes_back():
     w = World(n=2)
-    w.answer[0] = 'silent'
     w.start()
+    w.answer[0] = 'silent'       # it answered the first state, then died
     # the loop runs while c1 is drawn; it waits at the first tick c0 is drawn for
     w.until(lambda: w.mixer.selected == 0 and not w.mixer.forwarded)
     assert w.mixer.phase is Phase.RUNNING
@@ -283,6 +283,54 @@ def test_silent_controller_is_masked_after_its_timeout_redrawn_and_comes_back():
     assert not w.mixer.inputs[0].masked and any('is back' in text for _, text in w.logs)
     w.wait(1.0)
     assert any(i == 0 for i, _ in w.selected()[n:])   # drawn again
+    check_invariants(w)
+
+
+def first_tick_selection(**params):
+    w = World(n=2, **params)
+    w.start()
+    return w.mixer.selected
+
+
+@pytest.mark.parametrize('seed', [0, 1, 2, 3])
+def test_a_first_state_lost_to_discovery_replays_the_episode_and_changes_no_number(seed):
+    clean = World(n=2, iterations=2, seed=seed)
+    clean.start(run=True)
+    first = first_tick_selection(seed=seed)
+    # the controller drawn for the run's first tick never got that state (or its answer was lost):
+    # it answers from the next state on
+    w = World(n=2, iterations=2, seed=seed)
+    w.answer[first] = 'silent'
+    w.start()
+    assert w.mixer.selected == first and not w.mixer.forwarded
+    w.wait(0.28)
+    assert w.resets == 1
+    w.answer[first] = 'ok'       # matched by now: the replayed state reaches it
+    w.wait(0.04)
+    assert w.resets == 2 and not w.mixer.inputs[first].masked and w.mixer.inputs[first].missed == 0
+    assert any(level == 'warn' and 'replaying the episode from its reset' in text for level, text in w.logs)
+    w.until(lambda: w.mixer.done, 60)
+    assert w.result['theta_history'] == clean.result['theta_history']          # bit for bit
+    assert [t['returns'] for t in w.learner.told] == [t['returns'] for t in clean.learner.told]
+    assert all(t['available'] is None for t in w.learner.told)                  # nobody was masked
+    # the plant stepped on the same controllers' commands (one DT later: the extra reset)
+    assert [(s, p[0]) for s, p in w.steps] == [(s + DT, p[0]) for s, p in clean.steps]
+    assert w.result['missed_ticks'] == [0, 0]
+    check_invariants(w)
+
+
+def test_a_controller_silent_from_the_start_is_replayed_for_once_then_masked():
+    first = first_tick_selection()
+    w = World(n=2)
+    w.answer[first] = 'silent'
+    w.start()
+    w.wait(0.32)                  # its deadline: the episode is replayed from its reset
+    assert w.resets == 2 and not w.mixer.inputs[first].masked
+    assert w.mixer.selected == first and not w.mixer.forwarded   # the replayed tick draws it again
+    w.wait(0.32)                  # and it stays silent: masked and redrawn, not replayed again
+    assert w.mixer.inputs[first].masked and w.mixer.inputs[first].missed == 1 and w.resets == 2
+    assert w.mixer.forwarded and w.mixer.selected != first
+    assert sum('replaying the episode from its reset' in text for _, text in w.logs) == 1
     check_invariants(w)
 
 
