@@ -87,32 +87,47 @@ def subscribe_with_info(node, msg_type, topic: str, callback, qos, raw: bool = F
     return sub
 
 
-# How long a stopping node waits for its reliable subscribers to acknowledge what it published.
+# How long a stopping node waits for its reliable subscribers to acknowledge what it published:
+# the transient-local publishers first (what late joiners and recorders rely on: the fleet's plans
+# and results, theta, admissible commands; few samples, acknowledged long ago unless a reader's
+# side of the match is late), then the streams.
+FLUSH_HISTORY_S = 2.0
 FLUSH_S = 1.0
 
 
-def flush_publishers(nodes, timeout: float = FLUSH_S) -> bool:
-    """Wait (at most ``timeout`` s in all) until every reliable publisher of ``nodes`` has been
-    acknowledged by its matched subscribers; True when all were.
+def flush_publishers(nodes, timeout: float = FLUSH_S, history_timeout: float = FLUSH_HISTORY_S) -> bool:
+    """Wait until every reliable publisher of ``nodes`` has been acknowledged by its matched
+    subscribers: at most ``history_timeout`` s for the transient-local ones, then ``timeout`` s
+    for the others. True when all were; otherwise one line on stderr names the topics left.
 
     A process that exits right after its last publish loses what a slow reader (a recorder, a
     probe, ``ros2 bag record``) had not yet received: the samples die with the writer. Seen as
     the tail of a run missing from an observer, and a bag without the learner's final theta.
     """
     from rclpy.duration import Duration
-    deadline = time.monotonic() + timeout
-    done = True
-    for node in nodes:
-        for pub in list(node.publishers):
+    nodes = list(nodes)
+    pubs = [pub for node in nodes for pub in list(node.publishers)]
+    try:
+        pubs = [p for p in pubs if p.qos_profile.reliability == ReliabilityPolicy.RELIABLE]
+    except Exception:  # noqa: BLE001 - a context already shut down: nothing left to flush
+        return False
+    latched = [p for p in pubs if p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL]
+    left_unacked = []
+    for group, budget in ((latched, history_timeout), ([p for p in pubs if p not in latched], timeout)):
+        deadline = time.monotonic() + budget
+        for pub in group:
             left = deadline - time.monotonic()
-            if left <= 0:
-                return False
             try:
-                if pub.qos_profile.reliability == ReliabilityPolicy.RELIABLE and pub.get_subscription_count():
-                    done = pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))) and done
+                if pub.get_subscription_count() and (
+                        left <= 0 or not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))):
+                    left_unacked.append(pub.topic_name)
             except Exception:  # noqa: BLE001 - a context already shut down: nothing left to flush
                 return False
-    return done
+    if left_unacked:
+        print(f'[{nodes[0].get_name() if nodes else "node"}] stopping: not every subscriber acknowledged '
+              f'{", ".join(left_unacked)} (a reader that matched late or is gone); it may miss the last '
+              'messages', file=sys.stderr, flush=True)
+    return not left_unacked
 
 
 def _request_stop(signum, frame):  # noqa: ARG001 - signal handler signature

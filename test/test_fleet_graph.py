@@ -75,7 +75,11 @@ def check_fleet_bag(bag, result, per_group):
             msgs.setdefault(conn.topic, []).append(store.deserialize_cdr(raw, conn.msgtype))
     ns = '/queues_equal'
     results = [json.loads(m.data) for m in msgs[f'{ns}/learner/results']]
-    assert len(results) == result['episodes']
+    logs = bag.parent / 'logs'
+    unacked = [ln for f in sorted(logs.rglob('*.log')) for ln in f.read_text().splitlines()
+               if 'not every subscriber acknowledged' in ln] if logs.exists() else []
+    assert len(results) == result['episodes'], (sorted((r['group'], r['iteration'], r['index']) for r in results),
+                                                 unacked)
     assert sum(r['ticks'] for r in results) == result['ticks']
     plans = [json.loads(m.data) for m in msgs[f'{ns}/learner/plans']]
     assert {(p['iteration'], p['index']) for p in plans} == {(r['iteration'], r['index']) for r in results}

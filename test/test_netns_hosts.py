@@ -32,7 +32,8 @@ from netns_hosts import (NetnsHosts, clean_stale, list_netns, netns_hosts,  # no
 SIZE = 8000          # payload characters per message: > MTU, so each message is several fragments
 WANT = 40            # well-formed messages each host listener must hear
 PERIOD = 0.02        # talker period (s)
-DEADLINE = 20.0      # s for the listeners to hear WANT messages each
+DEADLINE = 60.0      # s for the listeners to hear WANT messages each (and exit): alone it takes
+#                      3-5 s; beside a fleet graph on two cores one took ~20 s
 
 TALKER = textwrap.dedent('''
     """Publish String '<prefix>:<seq>:' + 'x' * size every period s on topic until SIGINT."""
@@ -205,7 +206,11 @@ def test_dds_between_hosts_crosses_the_veths_and_nothing_leaks(scripts):
             talker_out = talker.stdout.read()
 
             for i, (proc, out) in enumerate(zip(listeners, outs), start=1):
-                assert out is not None, f'host {i} listener heard fewer than {WANT} messages in {DEADLINE} s'
+                if out is None:   # SIGINT: it says how many it heard (none: no match; some: a slow link)
+                    hosts.stop(proc)
+                    said = proc.communicate()[0]   # a retried communicate keeps what the first one read
+                    pytest.fail(f'host {i} listener heard fewer than {WANT} messages in {DEADLINE} s: '
+                                f'{said.strip()!r}; talker: {talker_out.strip()!r}')
                 assert proc.returncode == 0 and out.strip().endswith(f'done {WANT}'), (i, proc.returncode, out)
             assert talker_code == 0, talker_out
             delta = [{k: a[k] - b[k] for k in a} for b, a in zip(before, after)]
