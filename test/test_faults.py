@@ -278,9 +278,7 @@ def test_stalled_plant_stops_the_mixer_with_exit_code_3(ros_domain, tmp_path):
         n0 = len(probe.selected)
         probe.wait_for(lambda: len(probe.selected) > n0 + 50, 30, 'ticks of the next episode', g)
         g['plant'].signal(signal.SIGSTOP)
-        t_stop = time.monotonic()
         rc = mixer.wait(30)
-        n_after_stop = sum(1 for t, _ in list(probe.commands) if t > t_stop + 0.05)
     finally:
         g.stop()
         probe.close()
@@ -288,8 +286,12 @@ def test_stalled_plant_stops_the_mixer_with_exit_code_3(ros_domain, tmp_path):
     log = mixer.log()
     errors = [line for line in log.splitlines() if '[ERROR]' in line]
     assert len(errors) == 1 and 'plant_timeout' in errors[0] and 'stopping learning' in errors[0], log
-    assert n_after_stop <= 1  # at most the tick in flight when the plant stopped
     ticks = Ticks(probe, names)
+    # nothing forwarded for a state the plant did not send: at most the tick in flight when it
+    # stopped, whose state the probe may not have got (its arrival time says nothing: a loaded
+    # probe takes older commands late); no safe command either
+    newest_state = max(s for _, s in ticks.states)
+    assert len({s for s in ticks.forwarded if s > newest_state}) <= 1, (newest_state, sorted(ticks.forwarded)[-3:])
     check_forwarded_commands(ticks)
     result = read_json(tmp_path / 'mixer_result.json')
     assert result['exit_code'] == 3 and 1 <= result['iterations'] < 1000

@@ -92,8 +92,16 @@ def graph_run(tmp_path_factory):
                                     for t in [f'{NS}/plant/state', f'{NS}/plant/command']},
                     'services': dict(node.get_service_names_and_types()),
                 }
-        for _ in range(50):
+        # what the middleware already holds for the probe: taken until nothing new came for 0.5 s
+        # (the run's last messages, on a loaded machine a backlog of seconds)
+        def received():
+            return len(seen['states']) + len(seen['selected']) + len(seen['forwarded']) + \
+                sum(len(c) for c in seen['commands'].values())
+        quiet_from, count, drain_end = time.monotonic(), received(), time.monotonic() + 30
+        while time.monotonic() - quiet_from < 0.5 and time.monotonic() < drain_end:
             ex.spin_once(timeout_sec=0.01)
+            if received() != count:
+                quiet_from, count = time.monotonic(), received()
         if proc.poll() is None:
             os.killpg(proc.pid, 2)
             proc.wait(30)
