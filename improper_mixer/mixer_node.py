@@ -16,7 +16,8 @@ most of the mixer's time per tick.
 The node waits for the graph before it starts: every input has a publisher (of ``command_type``:
 another type is a wiring error, exit code 2), the reset service is up (and the plant's keyed
 ``plant/reset_episode``, given up to 2 s more: a plant without one is reset by ``plant/reset``)
-and, in lockstep, the state topic and the output are matched, on two polls 0.2 s apart.
+and, in lockstep, the state topic and the output are matched and so is every publisher the graph
+lists on each input, on two polls 0.2 s apart.
 
 A fleet group (``fleet_learner`` set) plays the plans of a learner node instead of its own
 learner's (:mod:`improper_mixer.fleet_link`).
@@ -296,9 +297,15 @@ class MixerNode(MixerParameters, Node):
             # otherwise the first state or command can be lost to discovery and the loop never starts
             for inp, sub in zip(cfg.inputs, self._input_subs):
                 # the graph lists the controller's publisher before this subscription has matched it:
-                # its first commands would be lost and it would miss the first ticks
-                if not sub.get_publisher_count() and self.get_publishers_info_by_topic(sub.topic_name):
-                    missing.append(f'a match with the publisher on {sub.topic_name} (input {inp.name!r})')
+                # its first commands would be lost and it would miss the first ticks. Every listed
+                # one: with two (a second node on the topic) and only the other matched, that
+                # one's commands would pass for the controller's (one publisher, nothing to check)
+                listed = len(self.get_publishers_info_by_topic(sub.topic_name))
+                matched = sub.get_publisher_count()
+                if matched < listed:
+                    missing.append(f'a match with the publisher on {sub.topic_name} (input {inp.name!r})' if listed == 1
+                                   else f'a match with all {listed} publishers on {sub.topic_name} (input '
+                                        f'{inp.name!r}; {matched} so far)')
             if not self.sub_state.get_publisher_count():
                 missing.append(f'a publisher on {self.sub_state.topic_name}')
             if not self.sub_reward.get_publisher_count():  # a first reward lost to discovery is a lost tick

@@ -70,7 +70,10 @@ def graph_run(tmp_path_factory):
     ex.add_node(node)
     cmd = [str(exe), SCENARIO, '--iterations', str(ITERATIONS), '--estimator', 'score',
            '--episodes', str(EPISODES), '--learning-rate', '0.01', '--out', str(out), '--no-bag',
-           '--domain-id', str(domain), '--timeout', '120']
+           '--domain-id', str(domain), '--timeout', '120',
+           # the mixer starts once this probe subscribes mixer/selected: else, on a loaded machine,
+           # most of the 8 s run can be over before the probe has matched the new nodes' writers
+           '--set', 'mixer.wait_for_observers=1']
     log = open(out / 'run.log', 'w+')
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     graph = None
