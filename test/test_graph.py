@@ -176,16 +176,16 @@ def _tick_of(stamp):
 
 
 def _checked_updates(stamps, per_episode: int = T):
-    """The updates the probe saw completely, a suffix of the run.
+    """The updates the probe saw completely: a contiguous run of at least MIN_FULL.
 
-    The probe may miss the first messages of any node: the mixer starts as soon as *its* inputs
-    are up, which can be before an outside observer (this probe, or the recorder) has matched the
-    new nodes' writers; seen here up to ~2 s (more on a loaded machine). Everything after that
-    must be complete.
+    The run waits for this probe to subscribe (wait_for_observers), but an outside observer can
+    still miss a few first messages (its reader's side of a match comes late) and, on a loaded
+    machine, the last ones (a process's writers wait at most 1 s at exit for the probe's
+    acknowledgements: ros_util.flush_publishers). Everything in between must be complete.
     """
     counts = np.bincount([_tick_of(s)[0] for s in stamps], minlength=ITERATIONS)
     full = [k for k in range(ITERATIONS) if counts[k] == EPISODES * per_episode]
-    assert full == list(range(ITERATIONS - len(full), ITERATIONS)) and len(full) >= MIN_FULL, counts
+    assert full and full == list(range(full[0], full[-1] + 1)) and len(full) >= MIN_FULL, counts
     return full
 
 
