@@ -158,6 +158,7 @@ class InputState:
     last_seq: int | None = None   # publication sequence number of its latest command (None: unknown)
     writer_run: int = 0      # commands in a row whose sequence numbers ran on by one (one writer)
     interleaved: int = 0     # breaks of that run while it had more than one publisher
+    first_state_replayed: bool = False   # an episode was replayed for it (Mixer._first_state_lost)
 
     def one_writer(self) -> bool:
         """With several publishers matched, whether one writer alone sends: its latest commands
@@ -256,7 +257,6 @@ class Mixer:
         self.pending_t0 = 0
         self.outside_moves = 0       # times the plant moved without the mixer's command
         self.bad_rewards = 0         # non-finite rewards (their episodes were replayed)
-        self._first_state_replays = set()  # inputs an episode was replayed for (_first_state_lost)
         self.stall_t0 = 0
         self._moves = []             # steady times of the recent ones (storm detection)
         self.pause_until = 0
@@ -732,10 +732,9 @@ class Mixer:
         keys are kept, so a keyed plant and the selection stream start again exactly as before and
         the numbers do not change. True if it did."""
         inp = self.inputs[i]
-        if (self.player.t > 0 or inp.latest is not None or i in self._first_state_replays
-                or self.cfg.reset_service is None):
+        if self.player.t > 0 or inp.latest is not None or inp.first_state_replayed or self.cfg.reset_service is None:
             return False
-        self._first_state_replays.add(i)
+        inp.first_state_replayed = True
         self.out.log('warn', f'controller {inp.name!r} has sent nothing since the mixer started and no command for '
                              f"the episode's first state within {inp.timeout} s (its first state or command lost "
                              'to discovery?): replaying the episode from its reset, once')

@@ -301,11 +301,9 @@ class MixerNode(MixerParameters, Node):
                 # one: with two (a second node on the topic) and only the other matched, that
                 # one's commands would pass for the controller's (one publisher, nothing to check)
                 listed = len(self.get_publishers_info_by_topic(sub.topic_name))
-                matched = sub.get_publisher_count()
-                if matched < listed:
-                    missing.append(f'a match with the publisher on {sub.topic_name} (input {inp.name!r})' if listed == 1
-                                   else f'a match with all {listed} publishers on {sub.topic_name} (input '
-                                        f'{inp.name!r}; {matched} so far)')
+                if sub.get_publisher_count() < listed:
+                    missing.append(f'a match with every publisher on {sub.topic_name} (input {inp.name!r}: '
+                                   f'{sub.get_publisher_count()} of {listed})')
             if not self.sub_state.get_publisher_count():
                 missing.append(f'a publisher on {self.sub_state.topic_name}')
             if not self.sub_reward.get_publisher_count():  # a first reward lost to discovery is a lost tick

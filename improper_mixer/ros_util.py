@@ -111,9 +111,11 @@ def flush_publishers(nodes, timeout: float = FLUSH_S, history_timeout: float = F
         pubs = [p for p in pubs if p.qos_profile.reliability == ReliabilityPolicy.RELIABLE]
     except Exception:  # noqa: BLE001 - a context already shut down: nothing left to flush
         return False
-    latched = [p for p in pubs if p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL]
+    latched, streams = [], []
+    for p in pubs:
+        (latched if p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL else streams).append(p)
     left_unacked = []
-    for group, budget in ((latched, history_timeout), ([p for p in pubs if p not in latched], timeout)):
+    for group, budget in ((latched, history_timeout), (streams, timeout)):
         deadline = time.monotonic() + budget
         for pub in group:
             left = deadline - time.monotonic()

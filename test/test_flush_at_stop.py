@@ -21,6 +21,8 @@ from std_msgs.msg import String  # noqa: E402
 
 from improper_mixer.ros_util import HISTORY_QOS, STREAM_QOS, flush_publishers  # noqa: E402
 
+from test_bag_common import wait_for  # noqa: E402
+
 READER = textwrap.dedent('''
     import sys
     import rclpy
@@ -38,13 +40,6 @@ READER = textwrap.dedent('''
 ''')
 
 
-def _wait(predicate, seconds, what):
-    deadline = time.monotonic() + seconds
-    while not predicate():
-        assert time.monotonic() < deadline, f'{what} within {seconds} s'
-        time.sleep(0.02)
-
-
 def test_flush_waits_for_acknowledgements_and_names_the_topics_left(ros_domain, capfd):
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=ros_domain)
@@ -54,8 +49,8 @@ def test_flush_waits_for_acknowledgements_and_names_the_topics_left(ros_domain, 
     reader = subprocess.Popen([sys.executable, '-c', READER], env=dict(os.environ), stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True, stdin=subprocess.DEVNULL, start_new_session=True)
     try:
-        _wait(lambda: history.get_subscription_count() and stream.get_subscription_count(), 30,
-              'the reader matched on both topics')
+        wait_for(lambda: history.get_subscription_count() and stream.get_subscription_count(), 30,
+                 'the reader matched on both topics')
         history.publish(String(data='kept'))
         stream.publish(String(data='live'))
         assert flush_publishers([node], timeout=10.0, history_timeout=10.0)   # a live reader acknowledges
